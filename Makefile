@@ -1,0 +1,37 @@
+# Two entry points of a fresh Debian machine: `make test` and `make evaluate`.
+# Each creates .venv and installs the pinned packages it needs.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: test evaluate lint benchmark clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	# CPU torch first, so that no dependency resolves a multi-GB CUDA build.
+	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q -e ".[dev]"
+	touch $(STAMP)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q tests
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+benchmark: $(STAMP)
+	$(BIN)/python benchmarks/selector.py
+	$(BIN)/python benchmarks/temperature.py
+
+evaluate: $(STAMP)
+	@echo "make evaluate: the evaluation recipe (recipes/evaluate.py), the keyframe environment"
+	@echo "and the shipped checkpoint have not landed yet (issues 3, 4 and 5)."
+	@echo "What exists now: the TemperatureScaler and UncertaintyAwareSelector modules;"
+	@echo "see README.md and docs/performance.md."
+	@exit 2
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache .hypothesis
