@@ -57,7 +57,9 @@ def flat_translation_index(index: torch.Tensor, grid_shape: tuple[int, int, int]
     return (index[..., 0] * vy + index[..., 1]) * vz + index[..., 2]
 
 
-def unflatten_translation_index(flat: torch.Tensor, grid_shape: tuple[int, int, int]) -> torch.Tensor:
+def unflatten_translation_index(
+    flat: torch.Tensor, grid_shape: tuple[int, int, int]
+) -> torch.Tensor:
     """Flat index ``[...]`` -> voxel index ``[..., 3]`` (inverse of :func:`flat_translation_index`)."""
     _, vy, vz = grid_shape
     flat = flat.long()
@@ -83,9 +85,7 @@ def flatten_head(head: str, logits: torch.Tensor, target: torch.Tensor | None = 
     check_head(head)
     ev = EVENT_DIMS[head]
     if logits.dim() < ev + (1 if head == "rotation" else 0):
-        raise ValueError(
-            f"{head} logits must be shaped {_SHAPES[head]}, got {tuple(logits.shape)}"
-        )
+        raise ValueError(f"{head} logits must be shaped {_SHAPES[head]}, got {tuple(logits.shape)}")
     if head == "translation":
         grid = tuple(logits.shape[-3:])
         batch = logits.shape[:-3]
@@ -108,7 +108,9 @@ def flatten_head(head: str, logits: torch.Tensor, target: torch.Tensor | None = 
     target = torch.as_tensor(target)
     if target.dtype.is_floating_point or target.dtype == torch.bool:
         if target.dtype.is_floating_point and not torch.equal(target, target.round()):
-            raise ValueError(f"{head} target must hold integer class indices, got {target.dtype} values")
+            raise ValueError(
+                f"{head} target must hold integer class indices, got {target.dtype} values"
+            )
         target = target.long()
     if head == "translation":
         if tuple(target.shape) == tuple(batch) + (3,):
