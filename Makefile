@@ -7,12 +7,14 @@ STAMP := $(VENV)/.installed
 
 .PHONY: test evaluate lint benchmark clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml scripts/setup_vulkan.sh
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	# CPU torch first, so that no dependency resolves a multi-GB CUDA build.
 	$(BIN)/pip install -q torch==2.13.0
 	$(BIN)/pip install -q -e ".[dev]"
+	# ManiSkill renders through Vulkan: install CPU Vulkan (Mesa, bookworm-backports) if no device renders.
+	bash scripts/setup_vulkan.sh $(BIN)/python
 	touch $(STAMP)
 
 test: $(STAMP)

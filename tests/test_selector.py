@@ -415,3 +415,13 @@ def test_module_errors():
     td = TensorDict({"scaled_logits": {"translation": torch.zeros(2, 64)}}, batch_size=[2])
     with pytest.raises(ValueError, match="voxel grid"):
         UncertaintyAwareSelector(discrete_heads=())(td)
+
+
+@pytest.mark.parametrize("distance, tau", [("euclidean", 3.2), ("squared", 7.0)])
+def test_dense_scores_and_greedy_score_equal_the_conv_reference(distance, tau):
+    logits = blobs((17, 13, 11), [(4, 5, 6), (12, 8, 3)], [1.5, 2.5], [8.0, 7.0], 0.5)
+    ref = conv_reference(logits, tau, distance)
+    assert torch.equal(sel.dense_scores(probabilities(logits), tau, distance), ref)
+    out = select_voxel(logits, "greedy", tau, distance)
+    flat = flat_of(out.greedy_index, logits.shape)
+    assert float(out.score) == pytest.approx(float(ref.reshape(-1)[flat]) / 2.0**50, rel=1e-6)

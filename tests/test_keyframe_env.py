@@ -1,0 +1,193 @@
+"""ManiSkillKeyframeEnv on real ManiSkill3 simulation with CPU rendering."""
+
+from __future__ import annotations
+
+import functools
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torchrl.envs import ParallelEnv
+from torchrl.envs.utils import check_env_specs
+
+from uatorchrl.data.recorder import record_expert_episode, replay_episode
+from uatorchrl.envs.keyframe_env import ManiSkillKeyframeEnv, make_keyframe_env
+
+pytestmark = pytest.mark.sim
+
+
+@pytest.fixture(scope="module")
+def env():
+    torch.set_num_threads(1)
+    e = ManiSkillKeyframeEnv("PickCube-v1", seed=0)
+    yield e
+    e.close()
+
+
+def _reset(env, seed):
+    return env.reset(TensorDict(episode_seed=torch.tensor([seed])))
+
+
+def _stay(td, gripper_open=1.0, ignore_collisions=1.0):
+    """An action that keeps the TCP where it is."""
+    return torch.cat(
+        [td["observation", "tcp_pose"], torch.tensor([gripper_open, ignore_collisions])]
+    )
+
+
+def test_check_env_specs(env):
+    check_env_specs(env, seed=0)
+
+
+def test_observation_content(env):
+    td = _reset(env, 3)
+    pc = td["observation", "point_cloud"]
+    n = sum(c.width * c.height for c in env.cameras)
+    assert pc["xyz"].shape == (n, 3) and pc["rgb"].dtype == torch.uint8
+    valid = pc["valid"]
+    assert 0.5 * n < int(valid.sum()) < n  # the floor and misses are dropped
+    assert torch.all(pc["xyz"][~valid] == 0)
+    # world frame: the table top is z = 0, nothing valid far below it (the ground is dropped)
+    assert float(pc["xyz"][valid][:, 2].min()) > -0.1
+    gripper_open, f1, f2, time = td["observation", "proprio"].tolist()
+    assert gripper_open == 1.0 and time == 1.0 and f1 > 0.03 and f2 > 0.03
+    assert td["task"] == "PickCube-v1"
+    assert td["language_instruction"] in env.spec_task.instructions
+    assert int(td["episode_seed"]) == 3
+
+
+def test_goal_marker_is_visible(env):
+    """PickCube hides its goal from cameras; the env shows it (success depends on it)."""
+    _reset(env, 5)
+    _, seg, valid = env._last_cloud
+    names = {i: getattr(a, "name", "") for i, a in env.unwrapped.segmentation_id_map.items()}
+    seen = {names.get(int(i)) for i in torch.unique(seg[valid])}
+    assert "goal_site" in seen and "cube" in seen and "ground" not in seen
+
+
+def test_seeded_reset_reproduces_the_episode(env):
+    a = _reset(env, 11)
+    _reset(env, 12)
+    b = _reset(env, 11)
+    other = ManiSkillKeyframeEnv("PickCube-v1")
+    c = _reset(other, 11)
+    other.close()
+    for x in (b, c):
+        assert torch.equal(
+            a["observation", "point_cloud", "xyz"], x["observation", "point_cloud", "xyz"]
+        )
+        assert torch.equal(a["observation", "tcp_pose"], x["observation", "tcp_pose"])
+    assert not torch.equal(
+        a["observation", "point_cloud", "xyz"], _reset(env, 12)["observation", "point_cloud", "xyz"]
+    )
+
+
+def test_set_seed_draws_reproducible_episode_seeds(env):
+    env.set_seed(7)
+    s1 = [int(env.reset()["episode_seed"]) for _ in range(2)]
+    env.set_seed(7)
+    s2 = [int(env.reset()["episode_seed"]) for _ in range(2)]
+    assert s1 == s2 and s1[0] != s1[1]
+
+
+@pytest.mark.parametrize("task", ["PickCube-v1", "PushCube-v1"])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_expert_replay_succeeds(env, task, seed):
+    e = env if task == "PickCube-v1" else ManiSkillKeyframeEnv(task)
+    try:
+        ep = record_expert_episode(e, seed)
+        assert ep.success, f"the {task} expert failed on seed {seed}"
+        actions = torch.stack([k["action"] for k in ep.keyframes])
+        rollout = replay_episode(e, seed, actions)
+        assert bool(rollout[-1]["next", "success"])
+        assert not rollout["next", "planning_failed"].any()
+        # the recorded observation before keyframe 0 is what reset returns
+        first = _reset(e, seed)
+        assert torch.equal(
+            ep.keyframes[0]["observation", "tcp_pose"], first["observation", "tcp_pose"]
+        )
+    finally:
+        if e is not env:
+            e.close()
+
+
+def test_planning_failure_is_a_failed_keyframe(env):
+    td = _reset(env, 0)
+    before = td["observation", "tcp_pose"].clone()
+    # inside the table with collision-aware planning: no plan exists
+    action = torch.tensor([0.05, 0.0, -0.04, *before[3:].tolist(), 1.0, 0.0])
+    out = env.step(td.set("action", action))["next"]
+    assert bool(out["planning_failed"]) and not bool(out["success"])
+    assert torch.allclose(out["observation", "tcp_pose"], before, atol=1e-3)
+    assert int(out["keyframe"]) == 1 and not bool(out["done"])
+
+
+def test_budget_truncates(env):
+    short = ManiSkillKeyframeEnv("PickCube-v1", keyframe_budget=2)
+    td = _reset(short, 0)
+    for k in range(2):
+        td = short.step(td.set("action", _stay(td)))
+        assert bool(td["next", "done"]) == (k == 1)
+        assert bool(td["next", "truncated"]) == (k == 1)
+        td = td["next"]
+    assert td["observation", "proprio"][-1] == -1.0  # time runs from 1 to -1 over the budget
+    short.close()
+
+
+@pytest.mark.parametrize(
+    "action, match",
+    [
+        (torch.full((9,), float("nan")), "NaN"),
+        (torch.tensor([0.0, 0.0, 0.1, 0, 0, 0, 0, 1, 1]), "quaternion"),
+        (torch.zeros(7), "9 numbers"),
+    ],
+)
+def test_bad_actions(env, action, match):
+    td = _reset(env, 0)
+    with pytest.raises(ValueError, match=match):
+        if action.shape == (9,):
+            env.step(td.set("action", action))
+        else:
+            env.check_action(action)
+
+
+def test_non_unit_quaternion_is_normalised_or_rejected(env):
+    p, q, _, _ = env.check_action(torch.tensor([0.0, 0.0, 0.1, 0.0, 2.0, 0.0, 0.0, 1, 1]))
+    assert q.tolist() == [0.0, 1.0, 0.0, 0.0]
+    strict = ManiSkillKeyframeEnv.__new__(ManiSkillKeyframeEnv)
+    strict.strict_quaternion, strict.workspace_low, strict.workspace_high = (
+        True,
+        env.workspace_low,
+        env.workspace_high,
+    )
+    with pytest.raises(ValueError, match="must be unit"):
+        strict.check_action(torch.tensor([0.0, 0.0, 0.1, 0.0, 2.0, 0.0, 0.0, 1, 1]))
+    # positions outside the scene box are clipped to it
+    p, _, _, _ = env.check_action(torch.tensor([9.0, -9.0, 0.1, 0, 1, 0, 0, 1, 1]))
+    assert p[0] == float(env.workspace_high[0]) and p[1] == float(env.workspace_low[1])
+
+
+def test_errors_at_construction():
+    with pytest.raises(KeyError, match="PickCube-v1"):
+        ManiSkillKeyframeEnv("NoSuchTask-v9")
+    with pytest.raises(ValueError, match="at least one camera"):
+        ManiSkillKeyframeEnv("PickCube-v1", cameras=())
+
+
+def test_parallel_env_runs_one_episode():
+    penv = ParallelEnv(2, functools.partial(make_keyframe_env, "PickCube-v1", keyframe_budget=2))
+    try:
+        stay = TensorDictModule(
+            lambda tcp: torch.cat([tcp, torch.ones(*tcp.shape[:-1], 2)], -1),
+            in_keys=[("observation", "tcp_pose")],
+            out_keys=["action"],
+        )
+        penv.set_seed(0)
+        rollout = penv.rollout(5, stay, break_when_any_done=True)
+        assert rollout.batch_size[0] == 2 and rollout.shape[1] == 2
+        assert rollout["next", "done"][:, -1].all()
+        seeds = rollout["episode_seed"][:, 0, 0]
+        assert seeds[0] != seeds[1]
+    finally:
+        penv.close()

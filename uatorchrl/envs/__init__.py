@@ -1,0 +1,1 @@
+"""ManiSkill3 tasks as TorchRL keyframe environments."""

@@ -1,0 +1,459 @@
+"""A ManiSkill3 task as a TorchRL keyframe ("next best pose") environment.
+
+PerAct-style policies act in keyframes: each action is a target gripper pose that a motion
+planner reaches, then the gripper opens or closes. ManiSkill has no such interface and TorchRL
+has no ManiSkill wrapper (pytorch/rl#2736); :class:`ManiSkillKeyframeEnv` provides both.
+
+Per step (one keyframe), with mplib through ManiSkill's Panda motion-planning solver:
+
+1. plan a screw motion to the target TCP pose, falling back to RRTConnect; with
+   ``ignore_collisions = 0`` the planner sees the scene's point cloud (robot, floor, shown goal
+   markers and the gripper's surroundings removed) as obstacles;
+2. execute the plan, then open or close the gripper (6 low-level steps, as the solutions do);
+3. render the merged world-frame point cloud of the cameras (only here: low-level steps run in
+   ManiSkill's ``state`` observation mode, ~3 ms instead of ~300 ms each).
+
+A planning failure is a failed keyframe: the arm and gripper stay, ``planning_failed`` is set,
+the keyframe counts against the budget; nothing raises. The episode ends at success
+(``terminated``) or after the task's keyframe budget (``truncated``).
+
+Action (``"action"``, float32 ``[9]``): ``x, y, z`` (world frame, metres; clipped to the task's
+scene bounds), quaternion ``qw, qx, qy, qz`` (normalised; with ``strict_quaternion=True`` a norm
+off 1 by more than 1e-2 is an error instead), ``gripper_open`` (> 0.5: open),
+``ignore_collisions`` (> 0.5: plan without obstacles). NaN/inf or a zero quaternion is an error.
+
+Observation: ``("observation", "point_cloud", "xyz" | "rgb" | "valid")`` — a fixed-size merged
+cloud of all cameras (``[N, 3]`` float32, ``[N, 3]`` uint8, ``[N]`` bool; invalid points, i.e.
+no hit or the floor, are zero), ``("observation", "proprio")`` — PerAct's low-dim state
+``[gripper_open, finger_joint_1, finger_joint_2, time]`` with ``time = (1 - t / (budget - 1)) * 2 - 1``,
+``("observation", "tcp_pose")`` ``[7]``, ``"language_instruction"`` and ``"task"`` (strings),
+``"episode_seed"``, ``"keyframe"``; the step adds ``"success"`` and ``"planning_failed"``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
+from torchrl.envs import EnvBase
+
+from uatorchrl.envs.tasks import TaskSpec, get_task
+
+ACTION_DIM = 9
+_GROUND = "ground"
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """A static camera looking at a point of the scene.
+
+    Args:
+        name: unique camera id.
+        eye: camera position (world frame, metres).
+        target: the point it looks at.
+        width, height: resolution in pixels.
+        fov: vertical field of view in radians.
+    """
+
+    name: str
+    eye: tuple[float, float, float]
+    target: tuple[float, float, float]
+    width: int = 128
+    height: int = 128
+    fov: float = 1.0
+
+
+DEFAULT_CAMERAS: tuple[CameraSpec, ...] = (
+    CameraSpec("front_left", eye=(0.45, 0.45, 0.55), target=(-0.05, 0.0, 0.05)),
+    CameraSpec("front_right", eye=(0.45, -0.45, 0.55), target=(-0.05, 0.0, 0.05)),
+)
+"""Two cameras in front of the table, left and right of the robot's reach, above it."""
+
+
+def _keyframe_task_class(env_id: str, cameras: Sequence[CameraSpec]):
+    """The ManiSkill task class with its sensors replaced by ``cameras``.
+
+    ManiSkill's ``sensor_configs`` argument only edits existing cameras, so extra cameras need a
+    subclass overriding ``_default_sensor_configs``; agent-mounted cameras are dropped.
+    """
+    from mani_skill.sensors.camera import CameraConfig
+    from mani_skill.utils import sapien_utils
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    if env_id not in REGISTERED_ENVS:
+        raise KeyError(f"ManiSkill has no task {env_id!r}")
+    base = REGISTERED_ENVS[env_id].cls
+
+    def sensor_configs(self):
+        return [
+            CameraConfig(
+                c.name, sapien_utils.look_at(c.eye, c.target), c.width, c.height, c.fov, 0.01, 100
+            )
+            for c in cameras
+        ]
+
+    def setup_sensors(self, options):
+        # Robots with a wrist camera (panda_wristcam) add their own sensor; drop it so every
+        # task renders exactly ``cameras`` and observations have one size across the suite.
+        base._setup_sensors(self, options)
+        for uid in list(self._agent_sensor_configs):
+            self._sensors.pop(uid, None)
+            self._sensor_configs.pop(uid, None)
+        self.scene.sensors = self._sensors
+
+    return type(
+        f"{base.__name__}Keyframe",
+        (base,),
+        {"_default_sensor_configs": property(sensor_configs), "_setup_sensors": setup_sensors},
+    )
+
+
+class ManiSkillKeyframeEnv(EnvBase):
+    """A ManiSkill3 tabletop task where each step is one keyframe reached by a motion planner.
+
+    Args:
+        task: a registered task name (see :func:`uatorchrl.envs.tasks.task_names`) or a
+            :class:`~uatorchrl.envs.tasks.TaskSpec`.
+        cameras: the cameras whose point clouds are merged (default :data:`DEFAULT_CAMERAS`).
+        keyframe_budget: keyframes per episode; default the task's.
+        instruction: which of the task's phrasings to use (index), or ``None`` to draw one per
+            episode from the episode seed.
+        refine_steps: extra low-level steps holding the last waypoint of a plan (settles the arm).
+        render_backend: ``"cpu"`` (software Vulkan) or ``"gpu"``.
+        strict_quaternion: raise on a non-unit quaternion instead of normalising it.
+        seed: seed of the episode-seed generator (see :meth:`set_seed`).
+
+    An episode's seed can be given per reset as ``env.reset(TensorDict(episode_seed=...))``;
+    otherwise it is drawn from the generator seeded by :meth:`set_seed`. The same episode seed
+    reproduces the same initial scene exactly (the scene is rebuilt at every reset).
+
+    Examples:
+        >>> env = ManiSkillKeyframeEnv("PickCube-v1")  # doctest: +SKIP
+        >>> td = env.reset()  # doctest: +SKIP
+        >>> td["observation", "point_cloud", "xyz"].shape  # doctest: +SKIP
+        torch.Size([32768, 3])
+    """
+
+    batch_locked = True
+
+    def __init__(
+        self,
+        task: str | TaskSpec,
+        *,
+        cameras: Sequence[CameraSpec] = DEFAULT_CAMERAS,
+        keyframe_budget: int | None = None,
+        instruction: int | None = 0,
+        refine_steps: int = 5,
+        render_backend: str = "cpu",
+        strict_quaternion: bool = False,
+        seed: int | None = None,
+        device: str | torch.device = "cpu",
+    ) -> None:
+        super().__init__(device=device, batch_size=torch.Size([]))
+        self.spec_task = get_task(task) if isinstance(task, str) else task
+        if not cameras:
+            raise ValueError("at least one camera is needed for a point-cloud observation")
+        names = [c.name for c in cameras]
+        if len(set(names)) != len(names):
+            raise ValueError(f"camera names must be unique, got {names}")
+        self.cameras = tuple(cameras)
+        self.keyframe_budget = int(keyframe_budget or self.spec_task.keyframe_budget)
+        if self.keyframe_budget < 1:
+            raise ValueError(f"keyframe_budget must be >= 1, got {keyframe_budget}")
+        if instruction is not None and not 0 <= instruction < len(self.spec_task.instructions):
+            raise ValueError(
+                f"instruction index {instruction} out of range: {self.spec_task.env_id} has "
+                f"{len(self.spec_task.instructions)} phrasings"
+            )
+        self.instruction_index = instruction
+        self.refine_steps = int(refine_steps)
+        self.render_backend = render_backend
+        self.strict_quaternion = bool(strict_quaternion)
+        self.n_points = sum(c.width * c.height for c in self.cameras)
+        lo = torch.tensor(self.spec_task.scene_bounds[:3], dtype=torch.float32)
+        hi = torch.tensor(self.spec_task.scene_bounds[3:], dtype=torch.float32)
+        self.workspace_low, self.workspace_high = lo, hi
+
+        cls = _keyframe_task_class(self.spec_task.env_id, self.cameras)
+        self._env = cls(
+            obs_mode="pointcloud",
+            control_mode="pd_joint_pos",
+            render_mode=None,
+            sim_backend="cpu",
+            render_backend=render_backend,
+            num_envs=1,
+        )
+        self._planner = None
+        self._keyframe = 0
+        self._episode_seed = 0
+        self._instruction = self.spec_task.instructions[instruction or 0]
+        self._rng = np.random.default_rng(seed)
+        self._make_specs()
+
+    # ------------------------------------------------------------------ specs
+    def _make_specs(self) -> None:
+        n = self.n_points
+        self.observation_spec = Composite(
+            observation=Composite(
+                point_cloud=Composite(
+                    xyz=Unbounded(shape=(n, 3), dtype=torch.float32),
+                    rgb=Unbounded(shape=(n, 3), dtype=torch.uint8),
+                    valid=Categorical(2, shape=(n,), dtype=torch.bool),
+                ),
+                proprio=Unbounded(shape=(4,), dtype=torch.float32),
+                tcp_pose=Unbounded(shape=(7,), dtype=torch.float32),
+            ),
+            language_instruction=NonTensor(shape=(), example_data=self._instruction),
+            task=NonTensor(shape=(), example_data=self.spec_task.env_id),
+            episode_seed=Unbounded(shape=(1,), dtype=torch.int64),
+            keyframe=Unbounded(shape=(1,), dtype=torch.int64),
+            success=Categorical(2, shape=(1,), dtype=torch.bool),
+            planning_failed=Categorical(2, shape=(1,), dtype=torch.bool),
+        )
+        low = torch.cat([self.workspace_low, -torch.ones(4), torch.zeros(2)])
+        high = torch.cat([self.workspace_high, torch.ones(4), torch.ones(2)])
+        self.action_spec = Bounded(low, high, shape=(ACTION_DIM,), dtype=torch.float32)
+        self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32)
+        self.done_spec = Composite(
+            done=Categorical(2, shape=(1,), dtype=torch.bool),
+            terminated=Categorical(2, shape=(1,), dtype=torch.bool),
+            truncated=Categorical(2, shape=(1,), dtype=torch.bool),
+        )
+
+    # ------------------------------------------------------------------ seeding
+    def _set_seed(self, seed: int | None) -> None:
+        self._rng = np.random.default_rng(seed)
+
+    # ------------------------------------------------------------------ ManiSkill plumbing
+    @property
+    def unwrapped(self):
+        """The ManiSkill environment underneath (one CPU-simulated scene)."""
+        return self._env
+
+    @contextlib.contextmanager
+    def _rendering(self):
+        """Render sensors only inside this block; low-level steps stay in state mode (fast)."""
+        env = self._env
+        env._obs_mode = "pointcloud"
+        try:
+            yield env
+        finally:
+            env._obs_mode = "state"
+
+    def _show_markers(self) -> None:
+        """Un-hide the goal markers the task hides from cameras but success depends on."""
+        shown = set(self.spec_task.show_to_cameras)
+        if not shown:
+            return
+        env = self._env
+        for obj in list(env._hidden_objects):
+            if obj.name in shown:
+                env._hidden_objects.remove(obj)
+                obj.show_visual()
+
+    def _make_planner(self):
+        from mani_skill.examples.motionplanning.panda.motionplanner import (
+            PandaArmMotionPlanningSolver,
+        )
+
+        with contextlib.redirect_stdout(io.StringIO()):
+            return PandaArmMotionPlanningSolver(
+                self._env,
+                debug=False,
+                vis=False,
+                base_pose=self._env.agent.robot.pose,
+                visualize_target_grasp_pose=False,
+                print_env_info=False,
+            )
+
+    def _tcp_pose(self) -> torch.Tensor:
+        return self._env.agent.tcp.pose.raw_pose[0].to(torch.float32).cpu()
+
+    def observe(self) -> TensorDict:
+        """Render the current keyframe observation (the same one :meth:`step` returns)."""
+        with self._rendering() as env:
+            obs = env.get_obs()
+        pc = obs["pointcloud"]
+        xyzw = pc["xyzw"][0].cpu()
+        seg = pc["segmentation"][0, :, 0].cpu()
+        valid = xyzw[:, 3] > 0.5
+        ground = [
+            i for i, a in self._env.segmentation_id_map.items() if getattr(a, "name", "") == _GROUND
+        ]
+        for gid in ground:
+            valid &= seg != gid
+        xyz = torch.where(valid[:, None], xyzw[:, :3], torch.zeros(()))
+        rgb = torch.where(valid[:, None], pc["rgb"][0].cpu(), torch.zeros((), dtype=torch.uint8))
+        self._last_cloud = (xyzw[:, :3], seg, valid)
+        qpos = self._env.agent.robot.get_qpos()[0].cpu()
+        t = self._keyframe
+        # PerAct's time feature, 1 at the first keyframe, -1 at the last one the policy acts on
+        # (and after it, once the budget is spent).
+        time = max(-1.0, (1.0 - t / max(self.keyframe_budget - 1, 1)) * 2.0 - 1.0)
+        gripper_open = float(self._planner.gripper_state == self._planner.OPEN)
+        proprio = torch.tensor(
+            [gripper_open, float(qpos[-2]), float(qpos[-1]), time], dtype=torch.float32
+        )
+        return TensorDict(
+            {
+                "observation": {
+                    "point_cloud": {
+                        "xyz": xyz.contiguous(),
+                        "rgb": rgb.contiguous(),
+                        "valid": valid,
+                    },
+                    "proprio": proprio,
+                    "tcp_pose": self._tcp_pose(),
+                },
+                "language_instruction": self._instruction,
+                "task": self.spec_task.env_id,
+                "episode_seed": torch.tensor([self._episode_seed], dtype=torch.int64),
+                "keyframe": torch.tensor([t], dtype=torch.int64),
+            },
+            batch_size=[],
+        )
+
+    def success(self) -> bool:
+        """Whether the task is solved in the current state."""
+        return bool(self._env.evaluate()["success"].reshape(-1)[0])
+
+    # ------------------------------------------------------------------ reset / step
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        seed = None
+        if tensordict is not None and "episode_seed" in tensordict.keys():
+            seed = int(tensordict.get("episode_seed").reshape(-1)[0])
+        if seed is None:
+            seed = int(self._rng.integers(0, 2**31 - 1))
+        self._episode_seed = seed
+        with self._rendering():
+            # Rebuilding the scene at every reset makes a seed reproduce its episode exactly:
+            # some tasks drift on repeated resets otherwise (field facts §4).
+            self._env.reset(seed=seed, options=dict(reconfigure=True))
+        self._show_markers()
+        self._planner = self._make_planner()
+        self._keyframe = 0
+        phrasings = self.spec_task.instructions
+        idx = (
+            self.instruction_index if self.instruction_index is not None else seed % len(phrasings)
+        )
+        self._instruction = phrasings[idx]
+        out = self.observe()
+        out.set("success", torch.tensor([self.success()]))
+        out.set("planning_failed", torch.zeros(1, dtype=torch.bool))
+        out.update(self.full_done_spec.zero())
+        return out
+
+    def check_action(self, action: torch.Tensor) -> tuple[np.ndarray, np.ndarray, bool, bool]:
+        """Validate one action; returns ``(position, quaternion wxyz, gripper_open, ignore_collisions)``.
+
+        Raises:
+            ValueError: wrong shape, NaN/inf, a zero quaternion, or (``strict_quaternion``) one
+                whose norm is not within 1e-2 of 1.
+        """
+        a = torch.as_tensor(action, dtype=torch.float64).reshape(-1)
+        if a.numel() != ACTION_DIM:
+            raise ValueError(
+                f"a keyframe action has {ACTION_DIM} numbers (xyz, quaternion wxyz, gripper_open, "
+                f"ignore_collisions), got shape {tuple(torch.as_tensor(action).shape)}"
+            )
+        if not torch.isfinite(a).all():
+            raise ValueError(f"keyframe action contains NaN/inf: {a.tolist()}")
+        q = a[3:7]
+        norm = float(q.norm())
+        if norm < 1e-6 or (self.strict_quaternion and abs(norm - 1.0) > 1e-2):
+            raise ValueError(
+                f"keyframe quaternion must be unit (wxyz), got norm {norm:.4f}: {q.tolist()}; "
+                "normalise it (the decoder's euler->quaternion does)"
+            )
+        # Positions outside the scene box are clipped to it (documented, the voxel grid's extent).
+        p = a[:3].clamp(self.workspace_low.double(), self.workspace_high.double())
+        return p.numpy(), (q / norm).numpy(), bool(a[7] > 0.5), bool(a[8] > 0.5)
+
+    def _collision_points(self) -> np.ndarray:
+        """Scene obstacles for collision-aware planning: the last rendered cloud without the robot,
+        the floor and the shown goal markers, and without points within 6 cm of the TCP (what the
+        gripper holds or is about to grasp)."""
+        xyz, seg, valid = self._last_cloud
+        skip = set()
+        for i, actor in self._env.segmentation_id_map.items():
+            name = getattr(actor, "name", "")
+            if (
+                name in self.spec_task.show_to_cameras
+                or name == _GROUND
+                or name.startswith("panda_")
+            ):
+                skip.add(i)
+        keep = valid.clone()
+        for i in skip:
+            keep &= seg != i
+        pts = xyz[keep]
+        tcp = self._tcp_pose()[:3]
+        pts = pts[(pts - tcp).norm(dim=-1) > 0.06]
+        return pts.numpy().astype(np.float64)
+
+    def _move(self, p: np.ndarray, q: np.ndarray, ignore_collisions: bool) -> bool:
+        import sapien
+
+        planner = self._planner
+        current = self._tcp_pose().double().numpy()
+        angle = 2 * math.acos(min(1.0, abs(float(np.dot(current[3:], q)))))
+        if np.linalg.norm(current[:3] - p) < 1e-3 and angle < math.radians(0.5):
+            return True  # already there: a gripper-only keyframe
+        planner.clear_collisions()
+        if not ignore_collisions:
+            pts = self._collision_points()
+            if len(pts):
+                planner.add_collision_pts(pts)
+                planner.use_point_cloud = True
+        pose = sapien.Pose(p=p.astype(np.float32), q=q.astype(np.float32))
+        with contextlib.redirect_stdout(io.StringIO()):  # the solver prints planner statuses
+            res = planner.move_to_pose_with_screw(pose, refine_steps=self.refine_steps)
+            if isinstance(res, int) and res == -1:
+                res = planner.move_to_pose_with_RRTConnect(pose, refine_steps=self.refine_steps)
+        return not (isinstance(res, int) and res == -1)
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        p, q, gripper_open, ignore_collisions = self.check_action(tensordict.get("action"))
+        reached = self._move(p, q, ignore_collisions)
+        if reached:
+            planner = self._planner
+            want = planner.OPEN if gripper_open else planner.CLOSED
+            if planner.gripper_state != want:
+                with contextlib.redirect_stdout(io.StringIO()):
+                    if gripper_open:
+                        planner.open_gripper()
+                    else:
+                        planner.close_gripper()
+        self._keyframe += 1
+        success = self.success()
+        out = self.observe()
+        truncated = self._keyframe >= self.keyframe_budget and not success
+        out.set("success", torch.tensor([success]))
+        out.set("planning_failed", torch.tensor([not reached]))
+        out.set("reward", torch.tensor([float(success)], dtype=torch.float32))
+        out.set("terminated", torch.tensor([success]))
+        out.set("truncated", torch.tensor([truncated]))
+        out.set("done", torch.tensor([success or truncated]))
+        return out
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        env = getattr(self, "_env", None)
+        if env is not None:
+            env.close()
+            self._env = None
+        super().close(raise_if_closed=raise_if_closed)
+
+
+def make_keyframe_env(task: str, **kwargs) -> ManiSkillKeyframeEnv:
+    """Picklable factory for ``ParallelEnv`` / multi-process collectors:
+    ``functools.partial(make_keyframe_env, "PickCube-v1")``. Sets torch to one thread first:
+    torch's threads compete with the software renderer on small machines (field facts §4)."""
+    torch.set_num_threads(1)
+    return ManiSkillKeyframeEnv(task, **kwargs)
