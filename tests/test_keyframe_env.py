@@ -91,8 +91,16 @@ def test_set_seed_draws_reproducible_episode_seeds(env):
     assert s1 == s2 and s1[0] != s1[1]
 
 
-@pytest.mark.parametrize("task", ["PickCube-v1", "PushCube-v1"])
-@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize(
+    "task, seed",
+    [
+        ("PickCube-v1", 0),
+        ("PickCube-v1", 1),
+        ("PushCube-v1", 0),
+        ("PushCube-v1", 1),
+        ("LiftPegUpright-v1", 0),  # closes to the task's -0.6, not -1 (TaskSpec.gripper_closed)
+    ],
+)
 def test_expert_replay_succeeds(env, task, seed):
     e = env if task == "PickCube-v1" else ManiSkillKeyframeEnv(task)
     try:

@@ -23,6 +23,7 @@ import importlib
 import io
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import step_mdp
@@ -78,12 +79,15 @@ class _Recorder:
         self.env._keyframe = len(self.keyframes)
 
     def _gripper_open(self) -> bool:
-        return self.solver.gripper_state == self.solver.OPEN
+        return self.solver.gripper_state > 0
 
     def on_move(self, pose) -> None:
         if self.pending is not None:
             self._finalise(*self.pending, self._gripper_open())
-        target = torch.tensor([*pose.p, *pose.q], dtype=torch.float32)
+        # Solutions pass sapien.Pose or ManiSkill's batched Pose ([1, 3] / [1, 4]).
+        p = torch.as_tensor(np.asarray(pose.p, dtype=np.float32)).reshape(-1)
+        q = torch.as_tensor(np.asarray(pose.q, dtype=np.float32)).reshape(-1)
+        target = torch.cat([p, q])
         self.pending = (self.env.observe(), target)
 
     def before_gripper(self) -> None:

@@ -26,7 +26,8 @@ Observation: ``("observation", "point_cloud", "xyz" | "rgb" | "valid")`` — a f
 cloud of all cameras (``[N, 3]`` float32, ``[N, 3]`` uint8, ``[N]`` bool; invalid points, i.e.
 no hit or the floor, are zero), ``("observation", "proprio")`` — PerAct's low-dim state
 ``[gripper_open, finger_joint_1, finger_joint_2, time]`` with ``time = (1 - t / (budget - 1)) * 2 - 1``,
-``("observation", "tcp_pose")`` ``[7]``, ``"language_instruction"`` and ``"task"`` (strings),
+``("observation", "tcp_pose")`` ``[7]``, ``("observation", "scene_bounds")`` ``[6]`` (the
+task's voxel-grid box, so a multi-task voxelizer needs no task lookup), ``"language_instruction"`` and ``"task"`` (strings),
 ``"episode_seed"``, ``"keyframe"``; the step adds ``"success"`` and ``"planning_failed"``.
 """
 
@@ -123,8 +124,8 @@ class ManiSkillKeyframeEnv(EnvBase):
             :class:`~uatorchrl.envs.tasks.TaskSpec`.
         cameras: the cameras whose point clouds are merged (default :data:`DEFAULT_CAMERAS`).
         keyframe_budget: keyframes per episode; default the task's.
-        instruction: which of the task's phrasings to use (index), or ``None`` to draw one per
-            episode from the episode seed.
+        instruction: which of the task's phrasings to use (index), or ``None`` (default) for
+            phrasing ``episode_seed % n`` -- varied across episodes, fixed per seed.
         refine_steps: extra low-level steps holding the last waypoint of a plan (settles the arm).
         render_backend: ``"cpu"`` (software Vulkan) or ``"gpu"``.
         strict_quaternion: raise on a non-unit quaternion instead of normalising it.
@@ -149,7 +150,7 @@ class ManiSkillKeyframeEnv(EnvBase):
         *,
         cameras: Sequence[CameraSpec] = DEFAULT_CAMERAS,
         keyframe_budget: int | None = None,
-        instruction: int | None = 0,
+        instruction: int | None = None,
         refine_steps: int = 5,
         render_backend: str = "cpu",
         strict_quaternion: bool = False,
@@ -180,6 +181,7 @@ class ManiSkillKeyframeEnv(EnvBase):
         lo = torch.tensor(self.spec_task.scene_bounds[:3], dtype=torch.float32)
         hi = torch.tensor(self.spec_task.scene_bounds[3:], dtype=torch.float32)
         self.workspace_low, self.workspace_high = lo, hi
+        self._bounds = torch.cat([lo, hi])
 
         cls = _keyframe_task_class(self.spec_task.env_id, self.cameras)
         self._env = cls(
@@ -209,6 +211,7 @@ class ManiSkillKeyframeEnv(EnvBase):
                 ),
                 proprio=Unbounded(shape=(4,), dtype=torch.float32),
                 tcp_pose=Unbounded(shape=(7,), dtype=torch.float32),
+                scene_bounds=Unbounded(shape=(6,), dtype=torch.float32),
             ),
             language_instruction=NonTensor(shape=(), example_data=self._instruction),
             task=NonTensor(shape=(), example_data=self.spec_task.env_id),
@@ -297,7 +300,7 @@ class ManiSkillKeyframeEnv(EnvBase):
         # PerAct's time feature, 1 at the first keyframe, -1 at the last one the policy acts on
         # (and after it, once the budget is spent).
         time = max(-1.0, (1.0 - t / max(self.keyframe_budget - 1, 1)) * 2.0 - 1.0)
-        gripper_open = float(self._planner.gripper_state == self._planner.OPEN)
+        gripper_open = float(self._planner.gripper_state > 0)
         proprio = torch.tensor(
             [gripper_open, float(qpos[-2]), float(qpos[-1]), time], dtype=torch.float32
         )
@@ -311,6 +314,7 @@ class ManiSkillKeyframeEnv(EnvBase):
                     },
                     "proprio": proprio,
                     "tcp_pose": self._tcp_pose(),
+                    "scene_bounds": self._bounds.clone(),
                 },
                 "language_instruction": self._instruction,
                 "task": self.spec_task.env_id,
@@ -424,13 +428,12 @@ class ManiSkillKeyframeEnv(EnvBase):
         reached = self._move(p, q, ignore_collisions)
         if reached:
             planner = self._planner
-            want = planner.OPEN if gripper_open else planner.CLOSED
-            if planner.gripper_state != want:
+            if (planner.gripper_state > 0) != gripper_open:
                 with contextlib.redirect_stdout(io.StringIO()):
                     if gripper_open:
                         planner.open_gripper()
                     else:
-                        planner.close_gripper()
+                        planner.close_gripper(gripper_state=self.spec_task.gripper_closed)
         self._keyframe += 1
         success = self.success()
         out = self.observe()

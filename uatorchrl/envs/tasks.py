@@ -109,6 +109,9 @@ class TaskSpec:
     expert_success: float | None = None
     expert_keyframes: float | None = None
     notes: str = ""
+    gripper_closed: float = -1.0
+    """The gripper command "closed" means for this task (the Panda solver's CLOSED is -1;
+    LiftPegUpright's expert closes to -0.6 so the peg can pivot in the grasp when turned)."""
 
 
 _SPECS: tuple[TaskSpec, ...] = (
@@ -217,6 +220,9 @@ _SPECS: tuple[TaskSpec, ...] = (
             "resting on the table (z within 5 mm of its half length). The solution opens the "
             "gripper after planner.close()."
         ),
+        # lift_peg_upright.py: close_gripper(gripper_state=-0.6); a full close (-1) holds the peg
+        # rigidly and replaying its keyframes then fails 19/19 (recipes/check_faithfulness.py).
+        gripper_closed=-0.6,
     ),
     TaskSpec(
         env_id="PlaceSphere-v1",

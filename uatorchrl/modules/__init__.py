@@ -1,4 +1,4 @@
-"""TensorDict modules of the uncertainty-aware policy: temperature scaling and action selection.
+"""TensorDict modules of the policy: voxelizer, actor, temperature scaling, selection, decoder.
 
 Examples:
     >>> from uatorchrl.modules import TemperatureScaler, UncertaintyAwareSelector
@@ -7,7 +7,24 @@ Examples:
     (('scaled_logits', 'translation'), ('action_index', 'translation'))
 """
 
+from uatorchrl.modules.actor import VoxelActor, VoxelActorConfig
+from uatorchrl.modules.decoder import KeyframeActionDecoder, decode_action, encode_action
+from uatorchrl.modules.instruction import WordEmbeddingEncoder
 from uatorchrl.modules.selector import SelectorOutput, UncertaintyAwareSelector, select_voxel
 from uatorchrl.modules.temperature import TemperatureScaler
+from uatorchrl.modules.voxelizer import Voxelizer, voxelize
 
-__all__ = ["SelectorOutput", "TemperatureScaler", "UncertaintyAwareSelector", "select_voxel"]
+__all__ = [
+    "KeyframeActionDecoder",
+    "SelectorOutput",
+    "TemperatureScaler",
+    "UncertaintyAwareSelector",
+    "VoxelActor",
+    "VoxelActorConfig",
+    "Voxelizer",
+    "WordEmbeddingEncoder",
+    "decode_action",
+    "encode_action",
+    "select_voxel",
+    "voxelize",
+]

@@ -1,0 +1,352 @@
+"""Demonstration storage: generation, resume, manifest, loading, replay (real simulation).
+
+One PickCube-v1 env is built for the module (Vulkan start-up costs seconds) and 2 + 1 expert
+episodes are simulated; the other generation tests replace the expert by a stub that returns
+stored keyframes, so they cost no simulation.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import MemoryMappedTensor
+
+from uatorchrl.data import demos as demos_mod
+from uatorchrl.data.demos import (
+    DemoGenerationError,
+    DemoWriter,
+    generate_demos,
+    load_demos,
+    load_episodes,
+    load_manifest,
+)
+from uatorchrl.data.recorder import ExpertEpisode, replay_episode
+from uatorchrl.data.splits import (
+    CALIB_EPISODES,
+    SPLIT_SEED_BASE,
+    SPLIT_SIZE,
+    SPLITS,
+    check_split,
+    split_of_seed,
+    split_seeds,
+)
+
+torch.set_num_threads(1)
+
+TASK = "PickCube-v1"
+SPLIT = "calib"
+BASE = SPLIT_SEED_BASE[SPLIT]
+REPO = Path(__file__).resolve().parents[1]
+
+
+# ---------------------------------------------------------------------- no simulation
+def test_splits_are_disjoint():
+    ranges = {s: set(split_seeds(s, 0, 1000)) for s in SPLITS}
+    for a in SPLITS:
+        for b in SPLITS:
+            if a != b:
+                assert not ranges[a] & ranges[b]
+    bases = sorted(SPLIT_SEED_BASE.values())
+    assert all(hi - lo >= SPLIT_SIZE for lo, hi in zip(bases, bases[1:]))
+    assert next(split_seeds("test", start=7)) == SPLIT_SEED_BASE["test"] + 7
+    assert split_of_seed(SPLIT_SEED_BASE["calib"] + 3) == "calib"
+    assert max(SPLIT_SEED_BASE.values()) + SPLIT_SIZE < 2**31  # a valid ManiSkill seed
+    assert CALIB_EPISODES == 25
+
+
+def test_unknown_split_is_a_clear_error(tmp_path):
+    for call in (
+        lambda: check_split("val"),
+        lambda: split_seeds("val"),
+        lambda: DemoWriter(tmp_path, TASK, "val"),
+        lambda: generate_demos(tmp_path, TASK, "val", 1),
+        lambda: load_demos(tmp_path, TASK, "val"),
+    ):
+        with pytest.raises(ValueError, match="unknown split 'val'.*train, calib, test"):
+            call()
+    with pytest.raises(ValueError, match="offsets"):
+        split_seeds("train", start=-1)
+
+
+def test_missing_directory_is_a_clear_error(tmp_path):
+    root = tmp_path / "nowhere"
+    with pytest.raises(FileNotFoundError, match="generate_demos.py") as info:
+        load_demos(root, TASK, SPLIT)
+    assert str(root) in str(info.value)
+
+
+# ---------------------------------------------------------------------- simulation
+@pytest.fixture(scope="module")
+def env():
+    from uatorchrl.envs.keyframe_env import ManiSkillKeyframeEnv
+
+    e = ManiSkillKeyframeEnv(TASK)
+    yield e
+    e.close()
+
+
+@pytest.fixture(scope="module")
+def demo_root(tmp_path_factory, env):
+    """2 real expert episodes of the calibration split (shared: tests copy it to modify it)."""
+    root = tmp_path_factory.mktemp("demos")
+    summary = generate_demos(root, TASK, SPLIT, 2, env=env, progress=False)
+    return root, summary
+
+
+def _copy(demo_root, tmp_path) -> Path:
+    dst = tmp_path / "demos"
+    shutil.copytree(demo_root[0], dst)
+    return dst
+
+
+def _stub_recorder(episode_td, fail=(), calls=None):
+    """An expert stub: successful episodes made of stored keyframes, failures for ``fail``."""
+
+    def record(env, seed):
+        if calls is not None:
+            calls.append(seed)
+        if seed in fail:
+            return ExpertEpisode(TASK, seed, success=False, keyframes=[episode_td[0].clone()])
+        kfs = [episode_td[i].clone() for i in range(episode_td.shape[0])]
+        return ExpertEpisode(TASK, seed, success=True, keyframes=kfs)
+
+    return record
+
+
+def test_generate_and_load(demo_root, env):
+    root, summary = demo_root
+    assert len(summary.kept) == 2 and summary.recorded == summary.kept
+    assert all(split_of_seed(s) == SPLIT for s in summary.kept)
+    assert summary.attempted == 2 + len(summary.skipped)
+    episodes = load_episodes(root, TASK, SPLIT)
+    assert len(episodes) == 2
+    n = env.n_points
+    for seed, ep in zip(summary.kept, episodes):
+        k = ep.shape[0]
+        assert k >= 2 and (root / TASK / SPLIT / f"{seed:08d}").is_dir()
+        pc = ep["observation", "point_cloud"]
+        assert pc["xyz"].shape == (k, n, 3) and pc["xyz"].dtype == torch.float32
+        assert pc["rgb"].shape == (k, n, 3) and pc["rgb"].dtype == torch.uint8
+        assert pc["valid"].shape == (k, n) and pc["valid"].dtype == torch.bool
+        assert pc["valid"].any(-1).all()
+        assert isinstance(pc["xyz"], MemoryMappedTensor)
+        assert ep["observation", "proprio"].shape == (k, 4)
+        assert ep["observation", "tcp_pose"].shape == (k, 7)
+        assert ep["action"].shape == (k, 9) and ep["action"].dtype == torch.float32
+        assert (ep["episode_seed"] == seed).all() and ep["episode_seed"].shape == (k, 1)
+        assert torch.equal(ep["keyframe"].view(-1), torch.arange(k))
+        phrasings = env.spec_task.instructions  # the env varies the phrasing with the seed
+        assert list(ep["language_instruction"]) == [phrasings[seed % len(phrasings)]] * k
+        assert list(ep["task"]) == [env.spec_task.env_id] * k
+        for action in ep["action"]:
+            assert env.action_spec.is_in(action), action
+            env.check_action(action)  # raises on an invalid action
+            assert abs(float(action[3:7].norm()) - 1) < 1e-3
+
+    demos = load_demos(root, TASK, SPLIT)
+    total = sum(ep.shape[0] for ep in episodes)
+    assert demos.batch_size == (total,)
+    assert demos["episode_seed"].view(-1).tolist() == [
+        s for s, ep in zip(summary.kept, episodes) for _ in range(ep.shape[0])
+    ]
+    assert demos[1]["observation", "point_cloud", "xyz"].shape == (n, 3)
+    assert isinstance(demos[1]["observation", "point_cloud", "xyz"], MemoryMappedTensor)
+    first = summary.kept[0]
+    assert (
+        demos[1]["language_instruction"]
+        == env.spec_task.instructions[first % len(env.spec_task.instructions)]
+    )
+    flat = load_demos(root, TASK, SPLIT, contiguous=True)
+    assert flat.batch_size == (total,)
+    assert torch.equal(flat["action"], demos["action"])
+    assert torch.equal(
+        flat["observation", "point_cloud", "xyz"], demos["observation", "point_cloud", "xyz"]
+    )
+
+
+def test_manifest(demo_root, env):
+    root, summary = demo_root
+    manifest = load_manifest(root)
+    entry = manifest["tasks"][TASK]["splits"][SPLIT]
+    assert sorted(int(s) for s in entry["kept"]) == summary.kept
+    versions = entry["versions"]
+    for pkg in ("torch", "torchrl", "tensordict", "mani_skill", "sapien", "numpy"):
+        assert versions[pkg], pkg
+    cams = entry["env"]["cameras"]
+    assert [c["name"] for c in cams] == [c.name for c in env.cameras]
+    for c in cams:
+        assert len(c["eye"]) == 3 and len(c["target"]) == 3 and c["width"] * c["height"] > 0
+        assert c["fov"] > 0
+    assert entry["env"]["n_points"] == env.n_points == sum(c["width"] * c["height"] for c in cams)
+    assert manifest["tasks"][TASK]["task_spec"]["env_id"] == env.spec_task.env_id
+    for e in entry["kept"].values():
+        assert e["keyframes"] >= 2 and e["record_s"] > 0 and e["bytes"] > 0
+    assert entry["summary"]["kept"] == 2 and entry["summary"]["seconds_per_attempt"] > 0
+
+
+def test_resume_records_only_missing_and_cleans_partial(demo_root, env, tmp_path, monkeypatch):
+    root = _copy(demo_root, tmp_path)
+    split_dir = root / TASK / SPLIT
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale = split_dir / f".tmp-{BASE + 99:08d}-{dead.pid}"
+    stale.mkdir()
+    (stale / "half.memmap").write_bytes(b"\0" * 16)
+    assert len(load_episodes(root, TASK, SPLIT)) == 2  # a temp dir is never an episode
+
+    calls = []
+    real = demos_mod.record_expert_episode
+    monkeypatch.setattr(
+        demos_mod, "record_expert_episode", lambda e, s: calls.append(s) or real(e, s)
+    )
+    summary = generate_demos(root, TASK, SPLIT, 3, env=env, progress=False)
+    first = demo_root[1].kept
+    assert not set(calls) & set(first)  # finished seeds are not run again
+    assert len(summary.recorded) == 1 and len(summary.kept) == 3
+    assert len(calls) == 1 + len([s for s in summary.skipped if s > max(first)])
+    assert not stale.exists()
+    assert len(load_episodes(root, TASK, SPLIT)) == 3
+
+    # complete already: nothing is simulated and no env is even built
+    def no_env(self):
+        raise AssertionError("no env needed")
+
+    monkeypatch.setattr(DemoWriter, "make_env", no_env)
+    calls.clear()
+    again = generate_demos(root, TASK, SPLIT, 3, progress=False)
+    assert calls == [] and again.kept == summary.kept and again.recorded == []
+
+
+def test_failed_experts_are_skipped_and_listed(demo_root, env, tmp_path, monkeypatch):
+    template = load_episodes(demo_root[0], TASK, SPLIT)[0]
+    root, calls = tmp_path / "demos", []
+    monkeypatch.setattr(
+        demos_mod, "record_expert_episode", _stub_recorder(template, fail={BASE + 1}, calls=calls)
+    )
+    summary = generate_demos(root, TASK, SPLIT, 2, env=env, progress=False)
+    assert summary.kept == [BASE, BASE + 2] and summary.skipped == [BASE + 1]
+    assert summary.attempted == 3 and calls == [BASE, BASE + 1, BASE + 2]
+    entry = load_manifest(root)["tasks"][TASK]["splits"][SPLIT]
+    assert list(entry["skipped"]) == [str(BASE + 1)]
+    assert "expert failed" in entry["skipped"][str(BASE + 1)]["reason"]
+    assert not (root / TASK / SPLIT / f"{BASE + 1:08d}").exists()
+    calls.clear()
+    generate_demos(root, TASK, SPLIT, 2, env=env, progress=False)
+    assert calls == []  # a failed seed is not retried on resume
+
+    monkeypatch.setattr(
+        demos_mod,
+        "record_expert_episode",
+        _stub_recorder(template, fail=set(range(BASE, BASE + 99))),
+    )
+    with pytest.raises(DemoGenerationError, match=r"only 2 of 5 .*max_attempts=4"):
+        generate_demos(root, TASK, SPLIT, 5, env=env, max_attempts=4, progress=False)
+
+
+def test_interrupted_write_leaves_no_half_episode(demo_root, env, tmp_path, monkeypatch):
+    template = load_episodes(demo_root[0], TASK, SPLIT)[0]
+    root = tmp_path / "demos"
+    monkeypatch.setattr(demos_mod, "record_expert_episode", _stub_recorder(template))
+    real_write = demos_mod._write_json_atomic
+
+    def interrupt(path, data):
+        if path.name == demos_mod.EPISODE_META:
+            raise KeyboardInterrupt
+        real_write(path, data)
+
+    monkeypatch.setattr(demos_mod, "_write_json_atomic", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        generate_demos(root, TASK, SPLIT, 1, env=env, progress=False)
+    assert [p.name for p in (root / TASK / SPLIT).iterdir()] == []
+    monkeypatch.setattr(demos_mod, "_write_json_atomic", real_write)
+    summary = generate_demos(root, TASK, SPLIT, 1, env=env, progress=False)
+    assert summary.recorded == [BASE]
+    ep = load_episodes(root, TASK, SPLIT)[0]
+    assert torch.equal(ep["action"], template["action"])
+
+
+def test_episodes_of_another_schema_are_refused(demo_root, env, tmp_path, monkeypatch):
+    template = load_episodes(demo_root[0], TASK, SPLIT)[0]
+    root = tmp_path / "demos"
+    monkeypatch.setattr(demos_mod, "record_expert_episode", _stub_recorder(template))
+    generate_demos(root, TASK, SPLIT, 1, env=env, progress=False)
+    changed = template.clone()
+    changed.set(("observation", "extra"), torch.zeros(changed.shape[0], 2))
+    monkeypatch.setattr(demos_mod, "record_expert_episode", _stub_recorder(changed))
+    with pytest.raises(ValueError, match="other entries.*observation/extra"):
+        generate_demos(root, TASK, SPLIT, 2, env=env, progress=False)
+    assert len(load_episodes(root, TASK, SPLIT)) == 1
+    changed.memmap(root / TASK / SPLIT / f"{BASE + 7:08d}")  # written by another tool
+    with pytest.warns(UserWarning, match="does not list"):
+        with pytest.raises(ValueError, match=rf"episodes \[{BASE + 7}\].*other entries"):
+            load_episodes(root, TASK, SPLIT)
+
+
+def test_resume_refuses_a_changed_task_spec(demo_root, env, tmp_path, monkeypatch):
+    root = _copy(demo_root, tmp_path)
+    template = load_episodes(root, TASK, SPLIT)[0]
+    monkeypatch.setattr(demos_mod, "record_expert_episode", _stub_recorder(template))
+    path = root / "manifest.json"
+    manifest = json.loads(path.read_text())
+    manifest["tasks"][TASK]["task_spec"]["notes"] = "edited"  # documentation: allowed
+    path.write_text(json.dumps(manifest))
+    assert len(generate_demos(root, TASK, SPLIT, 3, env=env, progress=False).recorded) == 1
+    manifest = json.loads(path.read_text())
+    manifest["tasks"][TASK]["task_spec"]["scene_bounds"][0] -= 0.1
+    path.write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match="task spec.*scene_bounds"):
+        generate_demos(root, TASK, SPLIT, 4, env=env, progress=False)
+
+
+def test_version_and_format_mismatch(demo_root, env, tmp_path, monkeypatch):
+    root = _copy(demo_root, tmp_path)
+    path = root / "manifest.json"
+    manifest = json.loads(path.read_text())
+    manifest["tasks"][TASK]["splits"][SPLIT]["versions"]["mani_skill"] = "0.0.0"
+    path.write_text(json.dumps(manifest))
+    with pytest.warns(UserWarning, match="other package versions"):
+        load_demos(root, TASK, SPLIT)
+    monkeypatch.setattr(
+        demos_mod,
+        "record_expert_episode",
+        _stub_recorder(load_episodes(root, TASK, SPLIT, check_versions=False)[0]),
+    )
+    with pytest.raises(ValueError, match="package versions.*mani_skill"):
+        generate_demos(root, TASK, SPLIT, 3, env=env, progress=False)
+    manifest["format_version"] = 999
+    path.write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match="format version 999"):
+        load_demos(root, TASK, SPLIT)
+
+
+def test_recipe_resumes_without_simulating(demo_root, tmp_path, monkeypatch, capsys):
+    root = _copy(demo_root, tmp_path)
+    spec = importlib.util.spec_from_file_location(
+        "generate_demos", REPO / "recipes" / "generate_demos.py"
+    )
+    recipe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(recipe)
+    monkeypatch.setattr(DemoWriter, "make_env", lambda self: pytest.fail("nothing to record"))
+    rc = recipe.main(
+        ["--tasks", TASK, "--split", SPLIT, "--episodes", "2", "--out", str(root), "--no-progress"]
+    )
+    out = capsys.readouterr().out
+    assert rc == 0 and f"{TASK}/{SPLIT}: kept 2/" in out and "keyframes/episode" in out
+    assert recipe.main(["--tasks", "NoSuchTask-v0", "--out", str(root)]) == 2
+
+
+def test_replay_loaded_episode(demo_root, env):
+    root, summary = demo_root
+    ep = load_episodes(root, TASK, SPLIT)[0]
+    rollout = replay_episode(env, summary.kept[0], ep["action"])
+    assert bool(rollout["next", "success"][-1])
+    assert torch.allclose(
+        rollout["observation", "tcp_pose"][0], ep["observation", "tcp_pose"][0], atol=1e-4
+    )
