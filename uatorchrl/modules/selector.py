@@ -23,11 +23,13 @@ Definitions used by every method, so that they agree exactly:
   the maximisers, else to the maximiser with the smallest flat index. Deterministic.
 
 ``method="exact"`` computes Algorithm 1 exactly but does not score every voxel: block sums of
-``p`` give an upper bound on ``S`` for every voxel of a block, the best scores found so far give a
-lower bound, and only blocks whose bound reaches it are scored exactly (row prefix sums over each
-block and its halo). When too many blocks survive (nearly uniform grids) it scores the whole grid
-with the same row-prefix-sum kernel. ``benchmarks/selector.py`` measures it against dense conv3d,
-FFT and the released code's Algorithm 2.
+``p`` (4^3 blocks) give an upper bound on ``S`` for every voxel of a block, exact scores of the
+greedy voxel's block and of the blocks with the highest bounds give a lower bound, and only
+blocks whose bound reaches it are scored exactly -- block by block (row prefix sums over each
+block and its halo) or, when measured costs say it is cheaper, over their bounding box with a
+summed-area-table kernel. Nearly uniform grids prune nothing and take that kernel over the whole
+grid. ``benchmarks/selector.py`` measures it against dense conv3d, FFT and the released code's
+Algorithm 2.
 """
 
 from __future__ import annotations
