@@ -126,7 +126,8 @@ class ManiSkillKeyframeEnv(EnvBase):
         keyframe_budget: keyframes per episode; default the task's.
         instruction: which of the task's phrasings to use (index), or ``None`` (default) for
             phrasing ``episode_seed % n`` -- varied across episodes, fixed per seed.
-        refine_steps: extra low-level steps holding the last waypoint of a plan (settles the arm).
+        refine_steps: extra low-level steps holding the last waypoint of a plan; default the
+            task's (``TaskSpec.refine_steps``: what its expert's keyframes replay best with).
         render_backend: ``"cpu"`` (software Vulkan) or ``"gpu"``.
         strict_quaternion: raise on a non-unit quaternion instead of normalising it.
         seed: seed of the episode-seed generator (see :meth:`set_seed`).
@@ -151,7 +152,7 @@ class ManiSkillKeyframeEnv(EnvBase):
         cameras: Sequence[CameraSpec] = DEFAULT_CAMERAS,
         keyframe_budget: int | None = None,
         instruction: int | None = None,
-        refine_steps: int = 5,
+        refine_steps: int | None = None,
         render_backend: str = "cpu",
         strict_quaternion: bool = False,
         seed: int | None = None,
@@ -174,7 +175,9 @@ class ManiSkillKeyframeEnv(EnvBase):
                 f"{len(self.spec_task.instructions)} phrasings"
             )
         self.instruction_index = instruction
-        self.refine_steps = int(refine_steps)
+        self.refine_steps = int(
+            self.spec_task.refine_steps if refine_steps is None else refine_steps
+        )
         self.render_backend = render_backend
         self.strict_quaternion = bool(strict_quaternion)
         self.n_points = sum(c.width * c.height for c in self.cameras)

@@ -109,6 +109,10 @@ class TaskSpec:
     expert_success: float | None = None
     expert_keyframes: float | None = None
     notes: str = ""
+    refine_steps: int = 0
+    """Extra low-level steps holding the last waypoint of each plan. The solutions use 0 except
+    PlugCharger's pre-insertion move (5); replaying PlaceSphere's expert succeeds 9/9 with 0 and
+    3/9 with 5, PlugCharger's 8/12 with 5 and 4/12 with 0."""
     gripper_closed: float = -1.0
     """The gripper command "closed" means for this task (the Panda solver's CLOSED is -1;
     LiftPegUpright's expert closes to -0.6 so the peg can pivot in the grasp when turned)."""
@@ -268,6 +272,7 @@ _SPECS: tuple[TaskSpec, ...] = (
             "pose. The receptacle is kinematic, centred at z = 0.1. The solution moves to the "
             "pre-insert pose twice (the second with 5 refine steps). Robot panda_wristcam."
         ),
+        refine_steps=5,  # as the solution's pre-insertion move; see TaskSpec.refine_steps
     ),
     TaskSpec(
         env_id="PullCubeTool-v1",

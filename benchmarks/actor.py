@@ -1,0 +1,144 @@
+"""Voxel actor costs: voxelize + forward (+ temperature + selector) per decision, training samples/s.
+
+Inputs are synthetic but shaped as the env's: a 32768-point merged cloud (two 128x128 cameras)
+with 85 % valid points, PerAct's proprio and an instruction of the task suite. Reports, per
+configuration, the median latency of one keyframe decision at batch 1 split into voxelize,
+actor forward and uncertainty-aware selection (exact, tau 5), and the training throughput of
+one Adam step on the summed cross-entropy of the four heads at batch 8 (fp32 and bf16 autocast).
+
+Usage::
+
+    python benchmarks/actor.py                    # the "cpu" configuration
+    python benchmarks/actor.py --config cpu --repeats 5 --json out.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import torch
+import torch.nn.functional as F
+from _common import machine_line  # benchmarks/ is on sys.path when run as a script
+from tensordict import TensorDict
+
+from uatorchrl.envs.tasks import DEFAULT_SCENE_BOUNDS
+from uatorchrl.heads import flatten_head
+from uatorchrl.modules import UncertaintyAwareSelector, VoxelActor, VoxelActorConfig, Voxelizer
+
+
+def observation(batch: int, n_points: int = 32768, seed: int = 0) -> TensorDict:
+    g = torch.Generator().manual_seed(seed)
+    lo = torch.tensor(DEFAULT_SCENE_BOUNDS[:3])
+    hi = torch.tensor(DEFAULT_SCENE_BOUNDS[3:])
+    xyz = lo + torch.rand(batch, n_points, 3, generator=g) * (hi - lo)
+    xyz[..., 2] = xyz[..., 2].clamp(max=0.1)  # most points on or near the table
+    td = TensorDict(
+        {
+            "observation": {
+                "point_cloud": {
+                    "xyz": xyz,
+                    "rgb": torch.randint(
+                        0, 256, (batch, n_points, 3), generator=g, dtype=torch.uint8
+                    ),
+                    "valid": torch.rand(batch, n_points, generator=g) < 0.85,
+                },
+                "proprio": torch.rand(batch, 4, generator=g),
+                "scene_bounds": torch.tensor(DEFAULT_SCENE_BOUNDS).expand(batch, 6),
+            },
+        },
+        batch_size=[batch],
+    )
+    td.set_non_tensor(
+        "language_instruction", "pick up the red cube and move it to the green target"
+    )
+    return td
+
+
+def median_time(fn, repeats: int) -> float:
+    fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--config", default="cpu")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--batch", type=int, default=8)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    print(machine_line())
+    cfg = VoxelActorConfig.named(args.config)
+    actor = VoxelActor.from_config(cfg)
+    voxelizer = Voxelizer(voxels=cfg.voxels)
+    selector = UncertaintyAwareSelector(method="exact", tau=5.0, logits_key="logits")
+    print(f"config {args.config}: V={cfg.voxels}, {actor.param_count():,} parameters")
+
+    one = observation(1)[0]
+    actor.eval()
+    with torch.no_grad():
+        t_vox = median_time(lambda: voxelizer(one.clone()), args.repeats)
+        grid = voxelizer(one.clone())
+        t_fwd = median_time(lambda: actor(grid.clone()), args.repeats)
+        logits = actor(grid.clone())
+        t_sel = median_time(lambda: selector(logits.clone()), args.repeats)
+    decision = t_vox + t_fwd + t_sel
+
+    batch = voxelizer(observation(args.batch, seed=1))
+    labels = {
+        "translation": torch.randint(0, cfg.voxels, (args.batch, 3)),
+        "rotation": torch.randint(0, cfg.rotation_bins, (args.batch, 3)),
+        "gripper": torch.randint(0, 2, (args.batch,)),
+        "collision": torch.randint(0, 2, (args.batch,)),
+    }
+    actor.train()
+    opt = torch.optim.Adam(actor.parameters(), lr=1e-4)
+
+    def step(bf16: bool) -> None:
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            out = actor(batch.clone())
+            loss = 0.0
+            for head, target in labels.items():
+                z, y = flatten_head(head, out["logits", head].float(), target)
+                loss = loss + F.cross_entropy(z, y) * (3 if head == "rotation" else 1)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    t_step = median_time(lambda: step(False), max(2, args.repeats // 2))
+    t_step_bf16 = median_time(lambda: step(True), max(2, args.repeats // 2))
+    res = {
+        "config": args.config,
+        "parameters": actor.param_count(),
+        "voxelize_ms": 1e3 * t_vox,
+        "forward_ms": 1e3 * t_fwd,
+        "select_ms": 1e3 * t_sel,
+        "decision_ms": 1e3 * decision,
+        "train_step_s": t_step,
+        "train_samples_per_s": args.batch / t_step,
+        "train_step_bf16_s": t_step_bf16,
+        "train_samples_per_s_bf16": args.batch / t_step_bf16,
+    }
+    print(
+        f"decision (batch 1): voxelize {res['voxelize_ms']:.1f} ms + forward {res['forward_ms']:.1f} ms "
+        f"+ select {res['select_ms']:.1f} ms = {res['decision_ms']:.1f} ms (target <= 150 ms)"
+    )
+    print(
+        f"training (batch {args.batch}): fp32 {t_step:.2f} s/step = {res['train_samples_per_s']:.1f} "
+        f"samples/s; bf16 autocast {t_step_bf16:.2f} s/step = {res['train_samples_per_s_bf16']:.1f} "
+        f"samples/s ({t_step / t_step_bf16:.2f}x)"
+    )
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(res, f, indent=1)
+
+
+if __name__ == "__main__":
+    main()
