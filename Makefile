@@ -27,12 +27,15 @@ lint: $(STAMP)
 benchmark: $(STAMP)
 	$(BIN)/python benchmarks/selector.py
 	$(BIN)/python benchmarks/temperature.py
+	$(BIN)/python benchmarks/env.py
+	$(BIN)/python benchmarks/actor.py
 
 evaluate: $(STAMP)
-	@echo "make evaluate: the evaluation recipe (recipes/evaluate.py), the keyframe environment"
-	@echo "and the shipped checkpoint have not landed yet (issues 3, 4 and 5)."
-	@echo "What exists now: the TemperatureScaler and UncertaintyAwareSelector modules;"
-	@echo "see README.md and docs/performance.md."
+	@echo "make evaluate: the evaluation recipe (recipes/evaluate.py) and the shipped checkpoint"
+	@echo "have not landed yet (issues 4 and 5)."
+	@echo "What exists now: the keyframe environment and demos (recipes/generate_demos.py), the"
+	@echo "voxelizer, actor, TemperatureScaler, UncertaintyAwareSelector and decoder modules;"
+	@echo "see README.md, docs/environment.md and docs/performance.md."
 	@exit 2
 
 clean:
