@@ -1,0 +1,90 @@
+"""The uncertainty-aware keyframe policy: one ``TensorDictSequential`` from observation to action.
+
+``voxelizer -> voxel actor -> [TemperatureScaler] -> UncertaintyAwareSelector -> decoder``, for the
+paper's three deployment strategies:
+
+* ``"greedy"`` — argmax of every head (the pre-trained policy as is);
+* ``"ua-uncalibrated"`` — Algorithm 1 on the raw logits (T = 1);
+* ``"ua-calibrated"`` — Algorithm 1 on ``logits / T[task]`` (a fitted ``TemperatureScaler``).
+
+The policy reads the env's observation keys (point cloud, proprio, scene bounds, instruction,
+task) and writes ``"action"`` (and the intermediate keys: ``"voxel_grid"``, ``("logits", h)``,
+``("scaled_logits", h)``, ``("action_index", h)``, ``"neighbourhood_score"``). Every stage is
+deterministic.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from tensordict.nn import TensorDictSequential
+
+from uatorchrl.modules.actor import VoxelActor
+from uatorchrl.modules.decoder import KeyframeActionDecoder
+from uatorchrl.modules.selector import UncertaintyAwareSelector
+from uatorchrl.modules.temperature import TemperatureScaler
+from uatorchrl.modules.voxelizer import Voxelizer
+
+Strategy = Literal["greedy", "ua-uncalibrated", "ua-calibrated"]
+STRATEGIES: tuple[str, ...] = ("greedy", "ua-uncalibrated", "ua-calibrated")
+
+
+def make_policy(
+    actor: VoxelActor,
+    strategy: Strategy = "ua-calibrated",
+    *,
+    scaler: TemperatureScaler | None = None,
+    tau: float = 5.0,
+    distance: str = "euclidean",
+    selection: Literal["exact", "sparse"] = "exact",
+    **selector_kwargs,
+) -> TensorDictSequential:
+    """Build the deployed policy for one strategy.
+
+    Args:
+        actor: a (pre-trained) :class:`~uatorchrl.modules.actor.VoxelActor`; put in eval mode.
+        strategy: ``"greedy"``, ``"ua-uncalibrated"`` or ``"ua-calibrated"``.
+        scaler: the fitted temperatures; required for ``"ua-calibrated"`` (it is made strict, so
+            a task without a temperature is an error rather than a silent T = 1).
+        tau, distance: the neighbourhood (see :func:`~uatorchrl.modules.selector.select_voxel`).
+        selection: ``"exact"`` (Algorithm 1) or ``"sparse"`` (Algorithm 2).
+        **selector_kwargs: Algorithm 2's ``search_size``, ``search_step``, ...
+
+    Raises:
+        ValueError: an unknown strategy, or ``"ua-calibrated"`` without a scaler.
+
+    Examples:
+        >>> from uatorchrl.modules.actor import VoxelActorConfig
+        >>> actor = VoxelActor.from_config(VoxelActorConfig(voxels=8, patch=4, feat_dim=8,
+        ...     n_latents=4, latent_dim=16, depth=1, heads=2))
+        >>> [type(m).__name__ for m in make_policy(actor, "greedy").module]
+        ['Voxelizer', 'VoxelActor', 'UncertaintyAwareSelector', 'KeyframeActionDecoder']
+    """
+    if strategy not in STRATEGIES:
+        raise ValueError(f"unknown strategy {strategy!r}; choose one of {STRATEGIES}")
+    cfg = actor.config
+    actor.eval()
+    modules = [Voxelizer(voxels=cfg.voxels), actor]
+    logits_key = "logits"
+    if strategy == "ua-calibrated":
+        if scaler is None:
+            raise ValueError(
+                "strategy 'ua-calibrated' needs the fitted temperatures: pass scaler="
+                "TemperatureScaler.load('<temperatures.json>') (recipes/calibrate.py writes it)"
+            )
+        scaler.strict = True
+        modules.append(scaler)
+        logits_key = "scaled_logits"
+    method = "greedy" if strategy == "greedy" else selection
+    modules.append(
+        UncertaintyAwareSelector(
+            method=method,
+            tau=tau,
+            distance=distance,
+            grid_size=cfg.voxels,
+            logits_key=logits_key,
+            **selector_kwargs,
+        )
+    )
+    modules.append(KeyframeActionDecoder(cfg.voxels, cfg.rotation_bins))
+    return TensorDictSequential(*modules)
