@@ -1,0 +1,361 @@
+"""Train the PerAct-style voxel actor by behaviour cloning on expert keyframe demos (resumable).
+
+Loads the keyframes of every ``--tasks`` task from ``--demos/<task>/<split>/``, holds out a
+fraction of the episodes (by episode seed) for validation, and trains a
+:class:`~uatorchrl.modules.actor.VoxelActor` with PerAct's loss (sum of the heads'
+cross-entropies) and SE(3) augmentation. Scalars go to a torchrl ``CSVLogger`` under
+``<out>/logs/scalars/``; ``<out>/checkpoint.pt`` (model, optimizer, step, config, instruction
+encoder vocabulary, RNG states, logger state) is written atomically every
+``--checkpoint-every`` steps and at the end. ``--resume`` continues from it.
+
+Examples:
+    python recipes/train.py --tasks PickCube-v1 --steps 2000 --out runs/pick
+    python recipes/train.py --tasks PickCube-v1 --steps 4000 --out runs/pick --resume
+    python recipes/train.py --tasks all --config peract --bf16 --device cuda --out runs/all
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import os
+import random
+import sys
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import LazyStackedTensorDict
+
+from uatorchrl.data.demos import load_demos
+from uatorchrl.modules import VoxelActor, VoxelActorConfig, Voxelizer
+from uatorchrl.modules.instruction import WordEmbeddingEncoder
+from uatorchrl.training import bc_loss, head_metrics, instructions_of, prepare_batch
+
+CHECKPOINT = "checkpoint.pt"
+CHECKPOINT_FORMAT = 1
+OVERRIDES = (
+    "voxels",
+    "patch",
+    "feat_dim",
+    "n_latents",
+    "latent_dim",
+    "depth",
+    "heads",
+    "head_hidden",
+    "lang_dim",
+    "decoder",
+)
+"""Config fields settable from the command line (``--feat-dim`` etc.)."""
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that cannot be read, or that does not match this run."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line parser of the recipe."""
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--demos", default="data/demos", help="demo root directory")
+    p.add_argument("--tasks", nargs="+", default=["PickCube-v1"], help='task names, or "all"')
+    p.add_argument("--split", default="train")
+    p.add_argument("--config", default="cpu", choices=VoxelActorConfig.NAMES)
+    p.add_argument("--steps", type=int, default=1000, help="total optimisation steps")
+    p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--lr", type=float, default=5e-4)
+    p.add_argument("--weight-decay", type=float, default=0.0)
+    p.add_argument("--val-fraction", type=float, default=0.1, help="episodes held out per task")
+    p.add_argument("--val-every", type=int, default=100, help="validate every N steps")
+    p.add_argument("--log-every", type=int, default=10, help="log training scalars every N steps")
+    p.add_argument("--checkpoint-every", type=int, default=100)
+    p.add_argument("--out", default="runs/default", help="run directory")
+    p.add_argument("--resume", action="store_true", help=f"continue from <out>/{CHECKPOINT}")
+    p.add_argument("--bf16", action="store_true", help="bfloat16 autocast for the forward pass")
+    p.add_argument("--no-augment", action="store_true", help="disable the SE(3) augmentation")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
+    for name in OVERRIDES:
+        kind = str if name == "decoder" else int
+        p.add_argument(
+            f"--{name.replace('_', '-')}", type=kind, default=None, help="config override"
+        )
+    return p
+
+
+def make_config(args: argparse.Namespace) -> VoxelActorConfig:
+    """The actor config: the named ``--config`` with the command-line overrides applied."""
+    over = {k: getattr(args, k) for k in OVERRIDES if getattr(args, k, None) is not None}
+    return VoxelActorConfig.named(args.config, **over)
+
+
+def resolve_tasks(tasks: list[str]) -> list[str]:
+    """``["all"]`` -> every keyframe task; otherwise the names as given."""
+    if tasks == ["all"]:
+        from uatorchrl.envs.tasks import task_names  # noqa: PLC0415
+
+        return list(task_names())
+    return list(tasks)
+
+
+def split_episodes(
+    seeds_per_task: dict[str, list[int]], fraction: float, seed: int
+) -> dict[str, list[int]]:
+    """Held-out episode seeds per task: ``round(fraction * n)`` episodes, at least one where
+    ``fraction > 0`` and the task has two or more episodes, never all of them."""
+    g = torch.Generator().manual_seed(seed)
+    out = {}
+    for task, seeds in sorted(seeds_per_task.items()):
+        seeds = sorted(seeds)
+        n = len(seeds)
+        k = int(round(fraction * n))
+        if fraction > 0 and n >= 2:
+            k = max(k, 1)
+        k = min(k, n - 1) if n else 0
+        perm = torch.randperm(n, generator=g).tolist()
+        out[task] = sorted(seeds[i] for i in perm[:k])
+    return out
+
+
+def load_keyframes(args: argparse.Namespace, tasks: list[str]):
+    """(train keyframes, val keyframes, held-out seeds, instructions) over all tasks."""
+    per_task = {t: load_demos(args.demos, t, args.split) for t in tasks}
+    seeds = {
+        t: sorted({int(s) for s in d["episode_seed"].flatten().tolist()})
+        for t, d in per_task.items()
+    }
+    held = split_episodes(seeds, args.val_fraction, args.seed)
+    train, val = [], []
+    for t, d in per_task.items():
+        ep = d["episode_seed"].flatten().tolist()
+        for i, s in enumerate(ep):
+            (val if int(s) in held[t] else train).append(d[i])
+    if not train:
+        raise ValueError(f"no training keyframes in {args.demos} for tasks {tasks}")
+    stack = LazyStackedTensorDict.lazy_stack
+    instructions = sorted({s for d in per_task.values() for s in instructions_of(d)})
+    return stack(train, 0), (stack(val, 0) if val else None), held, instructions
+
+
+def _atomic_save(obj: Any, path: Path) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: Path, config: VoxelActorConfig, tasks: list[str]) -> dict[str, Any]:
+    """Read and check a checkpoint.
+
+    Raises:
+        CheckpointError: the file is unreadable / not a checkpoint, or its config or tasks
+            differ from this run's (the differing fields are named).
+    """
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # noqa: BLE001 - any unpickling failure means a corrupt file
+        raise CheckpointError(
+            f"cannot read checkpoint {path}: {type(exc).__name__}: {exc}"
+        ) from exc
+    need = ("format", "model", "optimizer", "step", "config", "encoder", "rng")
+    if not isinstance(ckpt, dict) or any(k not in ckpt for k in need):
+        got = sorted(ckpt) if isinstance(ckpt, dict) else type(ckpt).__name__
+        raise CheckpointError(
+            f"{path} is not a training checkpoint (expected keys {need}, got {got})"
+        )
+    if ckpt["format"] != CHECKPOINT_FORMAT:
+        raise CheckpointError(
+            f"{path} has checkpoint format {ckpt['format']}, expected {CHECKPOINT_FORMAT}"
+        )
+    now = dataclasses.asdict(config)
+    diff = {k: (ckpt["config"].get(k), v) for k, v in now.items() if ckpt["config"].get(k) != v}
+    if diff:
+        text = ", ".join(f"{k}: checkpoint {a!r}, now {b!r}" for k, (a, b) in diff.items())
+        raise CheckpointError(
+            f"config differs from the checkpoint's ({path}): {text}; resume with the same "
+            "--config / overrides or use another --out"
+        )
+    if sorted(ckpt.get("tasks", tasks)) != sorted(tasks):
+        raise CheckpointError(
+            f"tasks differ from the checkpoint's ({path}): checkpoint {ckpt.get('tasks')}, now {tasks}"
+        )
+    return ckpt
+
+
+def _batches(td, size: int):
+    for i in range(0, td.batch_size[0], size):
+        yield td[i : i + size]
+
+
+@torch.no_grad()
+def validate(actor, val, voxelizer, cfg, args) -> dict[str, float]:
+    """Mean held-out loss and :func:`~uatorchrl.training.head_metrics` (weighted by batch size)."""
+    actor.eval()
+    sums: dict[str, float] = {}
+    n = 0
+    for kb in _batches(val, args.batch):
+        td, labels = prepare_batch(kb, voxelizer, cfg, augment=False, device=args.device)
+        with torch.autocast(torch.device(args.device).type, torch.bfloat16, enabled=args.bf16):
+            out = actor(td)
+        loss, _ = bc_loss(out, labels)
+        m = head_metrics(out, labels, td["observation", "scene_bounds"], cfg.voxels)
+        m["loss"] = loss.item()
+        b = kb.batch_size[0]
+        for k, v in m.items():
+            sums[k] = sums.get(k, 0.0) + v * b
+        n += b
+    actor.train()
+    return {k: v / n for k, v in sums.items()}
+
+
+def train(args: argparse.Namespace) -> dict[str, Any]:
+    """Run (or resume) a training run described by the parsed ``args``.
+
+    Returns:
+        ``{"step", "checkpoint", "val"}``: the final step, the checkpoint path and the last
+        validation metrics (empty without held-out episodes).
+
+    Raises:
+        CheckpointError: ``--resume`` with a corrupt or mismatched checkpoint.
+        FileExistsError: a checkpoint exists in ``--out`` and ``--resume`` was not given.
+    """
+    from torchrl.record.loggers.csv import CSVLogger  # noqa: PLC0415
+    from tqdm import tqdm  # noqa: PLC0415
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    out = Path(args.out)
+    ckpt_path = out / CHECKPOINT
+    cfg = make_config(args)
+    tasks = resolve_tasks(args.tasks)
+    ckpt = None
+    if ckpt_path.exists():
+        if not args.resume:
+            raise FileExistsError(
+                f"{ckpt_path} exists; pass --resume to continue it or choose another --out"
+            )
+        ckpt = load_checkpoint(ckpt_path, cfg, tasks)
+    out.mkdir(parents=True, exist_ok=True)
+
+    train_kf, val_kf, held, instructions = load_keyframes(args, tasks)
+    if ckpt is not None:
+        enc_state = ckpt["encoder"]
+    else:
+        enc_state = {
+            "dim": cfg.lang_dim,
+            "max_tokens": cfg.max_tokens,
+            "n_hash": 64,
+            "vocabulary": list(WordEmbeddingEncoder(extra_vocabulary=instructions).vocabulary),
+        }
+    torch.manual_seed(args.seed)
+    random.seed(args.seed)
+    encoder = WordEmbeddingEncoder(
+        dim=enc_state["dim"],
+        max_tokens=enc_state["max_tokens"],
+        n_hash=enc_state["n_hash"],
+        vocabulary=enc_state["vocabulary"],
+    )
+    actor = VoxelActor(cfg, encoder=encoder).to(args.device)
+    opt = torch.optim.Adam(actor.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    gen = torch.Generator().manual_seed(args.seed)
+    logger = CSVLogger(exp_name="logs", log_dir=str(out))
+    step = 0
+    if ckpt is not None:
+        try:
+            actor.load_state_dict(ckpt["model"])
+            opt.load_state_dict(ckpt["optimizer"])
+        except (RuntimeError, ValueError, KeyError) as exc:
+            raise CheckpointError(f"{ckpt_path} does not fit this model: {exc}") from exc
+        step = int(ckpt["step"])
+        gen.set_state(ckpt["rng"]["generator"])
+        torch.set_rng_state(ckpt["rng"]["torch"])
+        random.setstate(ckpt["rng"]["python"])
+        if "logger" in ckpt:
+            logger.load_state_dict(ckpt["logger"])
+        if ckpt.get("held_out") != held:
+            print(
+                f"warning: held-out episodes differ from the checkpoint's "
+                f"({ckpt.get('held_out')} vs {held}); the demos changed?",
+                file=sys.stderr,
+            )
+
+    def save() -> None:
+        _atomic_save(
+            {
+                "format": CHECKPOINT_FORMAT,
+                "model": actor.state_dict(),
+                "optimizer": opt.state_dict(),
+                "step": step,
+                "config": dataclasses.asdict(cfg),
+                "encoder": enc_state,
+                "tasks": tasks,
+                "held_out": held,
+                "args": {k: v for k, v in vars(args).items() if k != "resume"},
+                "rng": {
+                    "generator": gen.get_state(),
+                    "torch": torch.get_rng_state(),
+                    "python": random.getstate(),
+                },
+                "logger": logger.state_dict(),
+            },
+            ckpt_path,
+        )
+
+    voxelizer = Voxelizer(cfg.voxels).to(args.device)
+    n_train = train_kf.batch_size[0]
+    dev_type = torch.device(args.device).type
+    val_metrics: dict[str, float] = {}
+    bar = tqdm(total=args.steps, initial=step, disable=args.no_progress, desc="train")
+    actor.train()
+    while step < args.steps:
+        idx = torch.randint(n_train, (args.batch,), generator=gen)
+        td, labels = prepare_batch(
+            train_kf[idx],
+            voxelizer,
+            cfg,
+            augment=not args.no_augment,
+            generator=gen,
+            device=args.device,
+        )
+        with torch.autocast(dev_type, torch.bfloat16, enabled=args.bf16):
+            outputs = actor(td)
+        loss, parts = bc_loss(outputs, labels)
+        if not math.isfinite(loss.item()):
+            raise FloatingPointError(f"non-finite loss {loss.item()} at step {step + 1}")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        step += 1
+        bar.update(1)
+        bar.set_postfix(loss=f"{loss.item():.3f}")
+        if step % args.log_every == 0 or step == args.steps:
+            logger.log_scalar("train/loss", loss.item(), step)
+            for head, v in parts.items():
+                logger.log_scalar(f"train/loss_{head}", v.item(), step)
+        if val_kf is not None and (step % args.val_every == 0 or step == args.steps):
+            val_metrics = validate(actor, val_kf, voxelizer, cfg, args)
+            for k, v in val_metrics.items():
+                logger.log_scalar(f"val/{k}", v, step)
+        if step % args.checkpoint_every == 0 or step == args.steps:
+            save()
+    bar.close()
+    if ckpt is not None and step == int(ckpt["step"]):
+        save()
+    return {"step": step, "checkpoint": ckpt_path, "val": val_metrics}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command-line entry point."""
+    args = build_parser().parse_args(argv)
+    try:
+        result = train(args)
+    except (CheckpointError, FileExistsError, FileNotFoundError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"step {result['step']}; checkpoint {result['checkpoint']}; val {result['val']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

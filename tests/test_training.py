@@ -1,0 +1,334 @@
+"""Training: BC loss, SE(3) augmentation, batch preparation, and the train recipe (real demos).
+
+Two real PickCube-v1 expert episodes are recorded once for the module (as tests/test_demos.py
+does); the recipe runs a tiny actor (16^3 voxels) for a few steps on them.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+from pathlib import Path
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from uatorchrl.data.augmentation import augment_keyframes, quat_multiply, se3_augment, yaw_matrix
+from uatorchrl.modules import VoxelActor, VoxelActorConfig, Voxelizer, encode_action
+from uatorchrl.training import bc_loss, head_metrics, prepare_batch
+
+torch.set_num_threads(1)
+
+TASK = "PickCube-v1"
+SPLIT = "train"
+REPO = Path(__file__).resolve().parents[1]
+TINY = dict(
+    voxels=16, patch=4, feat_dim=8, n_latents=8, latent_dim=16, depth=1, heads=2, head_hidden=32
+)
+TINY_ARGS = [
+    "--voxels=16",
+    "--patch=4",
+    "--feat-dim=8",
+    "--n-latents=8",
+    "--latent-dim=16",
+    "--depth=1",
+    "--heads=2",
+    "--head-hidden=32",
+    "--lang-dim=16",
+]
+
+
+def _recipe():
+    spec = importlib.util.spec_from_file_location("train_recipe", REPO / "recipes" / "train.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
+    w, x, y, z = (q / q.norm(dim=-1, keepdim=True)).unbind(-1)
+    return torch.stack(
+        [
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - w * z),
+            2 * (x * z + w * y),
+            2 * (x * y + w * z),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - w * x),
+            2 * (x * z - w * y),
+            2 * (y * z + w * x),
+            1 - 2 * (x * x + y * y),
+        ],
+        -1,
+    ).reshape(*q.shape[:-1], 3, 3)
+
+
+# ---------------------------------------------------------------------- loss / metrics
+def test_bc_loss_is_the_sum_of_cross_entropies():
+    g = torch.Generator().manual_seed(0)
+    b, v, r = 3, 4, 12
+    logits = {
+        "translation": torch.randn(b, v, v, v, generator=g),
+        "rotation": torch.randn(b, 3, r, generator=g),
+        "gripper": torch.randn(b, 2, generator=g),
+        "collision": torch.randn(b, 2, generator=g),
+    }
+    labels = {
+        "translation": torch.randint(0, v, (b, 3), generator=g),
+        "rotation": torch.randint(0, r, (b, 3), generator=g),
+        "gripper": torch.randint(0, 2, (b,), generator=g),
+        "collision": torch.randint(0, 2, (b,), generator=g),
+    }
+    t = labels["translation"]
+    flat_t = (t[:, 0] * v + t[:, 1]) * v + t[:, 2]
+    expected = {
+        "translation": F.cross_entropy(logits["translation"].reshape(b, -1), flat_t),
+        "rotation": sum(
+            F.cross_entropy(logits["rotation"][:, a], labels["rotation"][:, a]) for a in range(3)
+        ),
+        "gripper": F.cross_entropy(logits["gripper"], labels["gripper"]),
+        "collision": F.cross_entropy(logits["collision"], labels["collision"]),
+    }
+    loss, parts = bc_loss(logits, labels)
+    torch.testing.assert_close(loss, sum(expected.values()))
+    for head, value in expected.items():
+        torch.testing.assert_close(parts[head], value)
+
+    from tensordict import TensorDict
+
+    td = TensorDict({("logits", h): x for h, x in logits.items()}, batch_size=[b])
+    torch.testing.assert_close(bc_loss(td, labels)[0], loss)
+
+
+def test_head_metrics_accuracy_and_translation_error():
+    v = 10
+    logits = {
+        "translation": torch.zeros(2, v, v, v),
+        "rotation": torch.zeros(2, 3, 8),
+        "gripper": torch.tensor([[1.0, 0.0], [0.0, 1.0]]),
+        "collision": torch.tensor([[1.0, 0.0], [1.0, 0.0]]),
+    }
+    logits["translation"][0, 1, 2, 3] = 5.0  # right
+    logits["translation"][1, 4, 2, 3] = 5.0  # 3 voxels off on x
+    logits["rotation"][:, :, 2] = 1.0
+    labels = {
+        "translation": torch.tensor([[1, 2, 3], [1, 2, 3]]),
+        "rotation": torch.tensor([[2, 2, 2], [2, 0, 2]]),
+        "gripper": torch.tensor([0, 1]),
+        "collision": torch.tensor([0, 1]),
+    }
+    m = head_metrics(logits, labels, torch.tensor([0.0, 0, 0, 1, 1, 1]), v)
+    assert m["translation_acc"] == pytest.approx(0.5)
+    assert m["translation_error_cm"] == pytest.approx((0 + 30.0) / 2)
+    assert m["rotation_acc"] == pytest.approx(0.5)
+    assert m["rotation_axis_acc"] == pytest.approx(5 / 6)
+    assert m["gripper_acc"] == pytest.approx(1.0)
+    assert m["collision_acc"] == pytest.approx(0.5)
+
+
+# ---------------------------------------------------------------------- augmentation
+def _random_actions(b: int, g: torch.Generator) -> torch.Tensor:
+    pos = torch.rand(b, 3, generator=g) * 0.6 + 0.2  # inside [0, 1]^3, away from the faces
+    q = torch.randn(b, 4, generator=g)
+    q = q / q.norm(dim=-1, keepdim=True)
+    rest = torch.randint(0, 2, (b, 2), generator=g).float()
+    return torch.cat([pos, q, rest], -1)
+
+
+def test_augmentation_is_one_rigid_transform_of_points_and_target():
+    g = torch.Generator().manual_seed(1)
+    b = 16
+    bounds = torch.tensor([0.0, 0.0, 0.0, 1.0, 1.0, 1.0])
+    action = _random_actions(b, g)
+    # points rigidly attached to the gripper: a fixed offset in the target's frame
+    offsets = torch.randn(b, 5, 3, generator=g) * 0.05
+    rot = _quat_to_matrix(action[:, 3:7])
+    xyz = action[:, None, :3] + offsets @ rot.transpose(-1, -2)
+    xyz = torch.cat([xyz, torch.rand(b, 20, 3, generator=g)], 1)
+    valid = torch.ones(b, 25, dtype=torch.bool)
+    valid[:, -3:] = False
+    res = se3_augment(xyz, valid, action, bounds, torch.Generator().manual_seed(2))
+
+    assert res.applied.all()
+    yaw_deg = torch.rad2deg(res.yaw)
+    assert (yaw_deg.abs() <= 45 + 1e-4).all()
+    torch.testing.assert_close(yaw_deg / 5, (yaw_deg / 5).round(), atol=1e-4, rtol=0)
+    assert (res.shift.abs() <= 0.125 + 1e-6).all()
+    assert (res.yaw != 0).any()
+    new_rot = _quat_to_matrix(res.action[:, 3:7])
+    # the attached points keep their pose relative to the (transformed) target
+    rel = (res.xyz[:, :5] - res.action[:, None, :3]) @ new_rot
+    torch.testing.assert_close(rel, offsets, atol=1e-5, rtol=0)
+    # orientation rotated by the yaw: R' = Rz(yaw) R
+    torch.testing.assert_close(new_rot, yaw_matrix(res.yaw) @ rot, atol=1e-5, rtol=0)
+    # invalid points are untouched, gripper / collision untouched
+    torch.testing.assert_close(res.xyz[:, -3:], xyz[:, -3:])
+    torch.testing.assert_close(res.action[:, 7:], action[:, 7:])
+    # the yaw is about the box centre: the centre only moves by the shift
+    centre = torch.full((b, 1, 3), 0.5)
+    moved = se3_augment(
+        centre, None, action, bounds, torch.Generator().manual_seed(2)
+    ).xyz  # same draws
+    torch.testing.assert_close(moved[:, 0], 0.5 + res.shift, atol=1e-6, rtol=0)
+
+
+def test_augmentation_keeps_target_in_bounds_and_falls_back_to_identity():
+    g = torch.Generator().manual_seed(3)
+    b = 64
+    bounds = torch.tensor([-0.5, -0.5, 0.0, 0.5, 0.5, 1.0])
+    action = _random_actions(b, g)
+    action[:, :3] = action[:, :3] - torch.tensor([0.5, 0.5, 0.0])
+    action[:8, :2] = 0.49  # near a corner: many draws leave the box
+    res = se3_augment(torch.rand(b, 4, 3, generator=g), None, action, bounds, g, max_tries=20)
+    lo, hi = bounds[:3], bounds[3:]
+    assert ((res.action[:, :3] >= lo - 1e-6) & (res.action[:, :3] <= hi + 1e-6)).all()
+
+    # a target that no draw can keep inside (a zero-width margin, large shifts): unchanged
+    tight = action.clone()
+    tight[:, :3] = torch.tensor([0.5, 0.5, 1.0])  # on the far corner
+    xyz = torch.rand(b, 4, 3, generator=g)
+    out = se3_augment(xyz, None, tight, bounds, g, translation_fraction=1.0, max_tries=1)
+    keep = ~out.applied
+    assert keep.any()
+    torch.testing.assert_close(out.action[keep], tight[keep])
+    torch.testing.assert_close(out.xyz[keep], xyz[keep])
+    assert (out.yaw[keep] == 0).all() and (out.shift[keep] == 0).all()
+
+
+def test_augmentation_with_zero_magnitudes_is_the_identity():
+    g = torch.Generator().manual_seed(4)
+    action = _random_actions(8, g)
+    xyz = torch.rand(8, 30, 3, generator=g)
+    res = se3_augment(
+        xyz, None, action, torch.tensor([0.0, 0, 0, 1, 1, 1]), g,
+        translation_fraction=0.0, max_yaw_deg=0.0,
+    )  # fmt: skip
+    torch.testing.assert_close(res.xyz, xyz)
+    torch.testing.assert_close(res.action, action)
+    assert res.applied.all()
+    identity = torch.tensor([1.0, 0, 0, 0]).expand(8, 4)
+    torch.testing.assert_close(quat_multiply(identity, action[:, 3:7]), action[:, 3:7])
+
+
+def test_augmentation_is_seeded():
+    action = _random_actions(4, torch.Generator().manual_seed(5))
+    xyz = torch.rand(4, 10, 3)
+    bounds = torch.tensor([0.0, 0, 0, 1, 1, 1])
+    a = se3_augment(xyz, None, action, bounds, torch.Generator().manual_seed(9))
+    b = se3_augment(xyz, None, action, bounds, torch.Generator().manual_seed(9))
+    torch.testing.assert_close(a.action, b.action)
+    torch.testing.assert_close(a.xyz, b.xyz)
+
+
+# ---------------------------------------------------------------------- real demos
+@pytest.fixture(scope="module")
+def demo_root(tmp_path_factory):
+    """2 real expert episodes of the train split."""
+    from uatorchrl.data.demos import generate_demos
+    from uatorchrl.envs.keyframe_env import ManiSkillKeyframeEnv
+
+    root = tmp_path_factory.mktemp("demos")
+    env = ManiSkillKeyframeEnv(TASK)
+    try:
+        generate_demos(root, TASK, SPLIT, 2, env=env, progress=False)
+    finally:
+        env.close()
+    return root
+
+
+def test_prepare_batch_on_real_keyframes(demo_root):
+    from uatorchrl.data.demos import load_demos
+
+    demos = load_demos(demo_root, TASK, SPLIT)
+    cfg = VoxelActorConfig(lang_dim=16, **TINY)
+    vox = Voxelizer(cfg.voxels)
+    kb = demos[torch.arange(demos.batch_size[0])]
+    td, labels = prepare_batch(kb, vox, cfg, augment=False)
+    n = kb.batch_size[0]
+    assert td["voxel_grid"].shape == (n, 10, 16, 16, 16)
+    ref = encode_action(kb["action"], kb["observation", "scene_bounds"], 16, cfg.rotation_bins)
+    for head in ref:
+        assert torch.equal(labels[head], ref[head])
+    out = VoxelActor(cfg)(td)
+    loss, _ = bc_loss(out, labels)
+    assert torch.isfinite(loss)
+
+    g = torch.Generator().manual_seed(0)
+    td_aug, labels_aug = prepare_batch(kb, vox, cfg, augment=True, generator=g)
+    bounds = kb["observation", "scene_bounds"]
+    pos = td_aug["action"][:, :3]
+    assert ((pos >= bounds[:, :3] - 1e-6) & (pos <= bounds[:, 3:] + 1e-6)).all()
+    assert not torch.equal(td_aug["action"], kb["action"])
+    aug = augment_keyframes(kb, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(aug["action"], td_aug["action"])
+    with pytest.raises(ValueError, match="voxels=16"):
+        prepare_batch(kb, Voxelizer(8), cfg)
+
+
+def _args(recipe, demo_root, out, *extra):
+    return recipe.build_parser().parse_args(
+        [
+            f"--demos={demo_root}",
+            f"--tasks={TASK}",
+            f"--split={SPLIT}",
+            f"--out={out}",
+            "--batch=2",
+            "--val-every=2",
+            "--checkpoint-every=2",
+            "--log-every=1",
+            "--no-progress",
+            "--device=cpu",
+            *TINY_ARGS,
+            *extra,
+        ]
+    )
+
+
+def _csv_steps(path: Path) -> list[int]:
+    return [int(line.split(",")[0]) for line in path.read_text().splitlines() if line]
+
+
+def test_train_recipe_runs_resumes_and_checks_checkpoints(demo_root, tmp_path):
+    recipe = _recipe()
+    out = tmp_path / "run"
+    res = recipe.train(_args(recipe, demo_root, out, "--steps=3"))
+    ckpt_path = out / "checkpoint.pt"
+    assert res["step"] == 3 and ckpt_path.exists()
+    ckpt = torch.load(ckpt_path, weights_only=False)
+    assert ckpt["step"] == 3 and ckpt["config"]["voxels"] == 16
+    assert ckpt["encoder"]["vocabulary"] and sum(len(v) for v in ckpt["held_out"].values()) == 1
+    loss_csv = out / "logs" / "scalars" / "train" / "loss.csv"
+    assert _csv_steps(loss_csv) == [1, 2, 3]
+    assert (out / "logs" / "scalars" / "val" / "translation_error_cm.csv").exists()
+    assert {"translation_acc", "translation_error_cm", "gripper_acc"} <= set(res["val"])
+    assert math.isfinite(res["val"]["loss"])
+
+    with pytest.raises(FileExistsError, match="--resume"):
+        recipe.train(_args(recipe, demo_root, out, "--steps=5"))
+    res = recipe.train(_args(recipe, demo_root, out, "--steps=5", "--resume"))
+    assert res["step"] == 5
+    assert torch.load(ckpt_path, weights_only=False)["step"] == 5
+    assert _csv_steps(loss_csv) == [1, 2, 3, 4, 5]
+
+    # resuming is exact: 3 + 2 steps == 5 steps straight
+    straight = tmp_path / "straight"
+    recipe.train(_args(recipe, demo_root, straight, "--steps=5"))
+    a = torch.load(ckpt_path, weights_only=False)["model"]
+    b = torch.load(straight / "checkpoint.pt", weights_only=False)["model"]
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], msg=k)
+
+    # a config mismatch names the file and the differing field
+    with pytest.raises(recipe.CheckpointError, match=r"config differs.*checkpoint\.pt.*voxels"):
+        recipe.train(_args(recipe, demo_root, out, "--steps=6", "--resume", "--voxels=32"))
+    assert recipe.main([str(a) for a in ["--resume", f"--out={out}", f"--demos={demo_root}"]]) == 2
+
+    # a corrupt file names the file
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(
+        recipe.CheckpointError, match=r"cannot read checkpoint .*bad.*checkpoint\.pt"
+    ):
+        recipe.train(_args(recipe, demo_root, bad, "--steps=6", "--resume"))
