@@ -20,13 +20,12 @@ import statistics
 import time
 
 import torch
-import torch.nn.functional as F
 from _common import machine_line  # benchmarks/ is on sys.path when run as a script
 from tensordict import TensorDict
 
 from uatorchrl.envs.tasks import DEFAULT_SCENE_BOUNDS
-from uatorchrl.heads import flatten_head
 from uatorchrl.modules import UncertaintyAwareSelector, VoxelActor, VoxelActorConfig, Voxelizer
+from uatorchrl.training import bc_loss
 
 
 def observation(batch: int, n_points: int = 32768, seed: int = 0) -> TensorDict:
@@ -103,11 +102,7 @@ def main() -> None:
 
     def step(bf16: bool) -> None:
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            out = actor(batch.clone())
-            loss = 0.0
-            for head, target in labels.items():
-                z, y = flatten_head(head, out["logits", head].float(), target)
-                loss = loss + F.cross_entropy(z, y) * (3 if head == "rotation" else 1)
+            loss, _ = bc_loss(actor(batch.clone()), labels)
         opt.zero_grad()
         loss.backward()
         opt.step()
