@@ -50,6 +50,56 @@ def check_head(head: str) -> None:
         raise ValueError(f"unknown head {head!r}; the heads are {HEADS}")
 
 
+def select_heads(logit_keys, target_keys, heads=None, purpose: str = "use") -> list[str]:
+    """The heads to work on, in :data:`HEADS` order, with clear errors for mismatched inputs.
+
+    With ``heads=None`` every head with logits is used and logits and labels must name the same
+    heads; otherwise the requested heads must be present in both.
+
+    Examples:
+        >>> select_heads(["gripper", "translation"], ["translation", "gripper"])
+        ['translation', 'gripper']
+    """
+    logit_keys, target_keys = list(logit_keys), list(target_keys)
+    for k in logit_keys + target_keys:
+        if not isinstance(k, str):
+            raise ValueError(f"head names must be strings, got key {k!r}; use one of {HEADS}")
+        check_head(k)
+    if heads is None:
+        unlabelled = [k for k in logit_keys if k not in target_keys]
+        orphans = [k for k in target_keys if k not in logit_keys]
+        if unlabelled or orphans:
+            raise ValueError(
+                f"logits and target must hold the same heads, got {sorted(logit_keys)} and "
+                f"{sorted(target_keys)}"
+                + (f"; no target for head(s) {unlabelled}" if unlabelled else "")
+                + (
+                    f"; target has labels for head(s) {orphans} but logits has no entry for them"
+                    if orphans
+                    else ""
+                )
+                + "; pass the missing entries, or pick a common subset with heads=..."
+            )
+        wanted = set(logit_keys)
+    else:
+        heads = [heads] if isinstance(heads, str) else list(heads)
+        for h in heads:
+            check_head(h)
+            for where, keys in (("logits", logit_keys), ("target", target_keys)):
+                if h not in keys:
+                    raise ValueError(
+                        f"head {h!r} was requested but {where} has no entry for it: {h!r} is "
+                        f"not in {where} (keys {sorted(keys)})"
+                    )
+        wanted = set(heads)
+    chosen = [h for h in HEADS if h in wanted]
+    if not chosen:
+        raise ValueError(
+            f"no heads to {purpose}; pass logits and targets for at least one of {HEADS}"
+        )
+    return chosen
+
+
 def flat_translation_index(index: torch.Tensor, grid_shape: tuple[int, int, int]) -> torch.Tensor:
     """Voxel index ``[..., 3]`` -> flat index ``[...]`` into a C-ordered ``grid_shape`` grid."""
     vx, vy, vz = grid_shape

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import torch
 
-from uatorchrl.heads import HEADS, SUB_DISTRIBUTIONS, check_head, flatten_head
+from uatorchrl.heads import SUB_DISTRIBUTIONS, check_head, flatten_head, select_heads
 
 __all__ = [
     "BinStats",
@@ -578,28 +578,5 @@ def _present_heads(
     target: Mapping[str, torch.Tensor],
     heads: Sequence[str] | None,
 ) -> list[str]:
-    logit_keys = list(logits.keys())  # .keys() rather than iter(): TensorDict views work too
-    target_keys = list(target.keys())
-    if heads is None:
-        for k in logit_keys:
-            check_head(k)
-        if set(logit_keys) != set(target_keys):
-            raise ValueError(
-                f"logits and target must hold the same heads, got {sorted(logit_keys)} and "
-                f"{sorted(target_keys)}; pass heads=... to pick a common subset"
-            )
-        chosen = [h for h in HEADS if h in logit_keys]
-    else:
-        if isinstance(heads, str):
-            heads = [heads]
-        chosen = list(dict.fromkeys(heads))  # drop duplicates, keep order
-        for h in chosen:
-            check_head(h)
-            if h not in logit_keys or h not in target_keys:
-                where = "logits" if h not in logit_keys else "target"
-                raise ValueError(
-                    f"head {h!r} is not in {where} (keys {sorted(logit_keys if where == 'logits' else target_keys)})"
-                )
-    if not chosen:
-        raise ValueError(f"no heads to evaluate; pass logits for at least one of {HEADS}")
-    return chosen
+    # .keys() rather than iter(): TensorDict views work too
+    return select_heads(logits.keys(), target.keys(), heads, purpose="evaluate")

@@ -56,6 +56,7 @@ from uatorchrl.heads import (
     check_head,
     flat_translation_index,
     flatten_head,
+    select_heads,
 )
 
 __all__ = ["LogitCache", "TemperatureFit", "collect_logits", "fit_temperature"]
@@ -232,40 +233,7 @@ def _prepare(logits: Any, target: Any, heads: Sequence[str] | None) -> tuple[lis
                 f"{name} must be a mapping head -> tensor (a dict or a TensorDict), got "
                 f"{type(obj).__name__}"
             )
-    logit_keys = list(logits.keys())
-    target_keys = list(target.keys())
-    for k in logit_keys + target_keys:
-        if not isinstance(k, str):
-            raise ValueError(f"head names must be strings, got key {k!r}; use one of {HEADS}")
-        check_head(k)
-    if heads is None:
-        orphans = [k for k in target_keys if k not in logit_keys]
-        if orphans:
-            raise ValueError(
-                f"target has labels for head(s) {orphans} but logits has no entry for them; "
-                f"pass their logits, drop them from target, or pick heads=..."
-            )
-        unlabelled = [k for k in logit_keys if k not in target_keys]
-        if unlabelled:
-            raise ValueError(
-                f"no target for head(s) {unlabelled}; pass their labels in target, or pick the "
-                f"labelled heads with heads=..."
-            )
-        chosen = [h for h in HEADS if h in logit_keys]
-    else:
-        if isinstance(heads, str):
-            heads = [heads]
-        chosen = []
-        for h in heads:
-            check_head(h)
-            if h not in logit_keys or h not in target_keys:
-                where = "logits" if h not in logit_keys else "target"
-                raise ValueError(f"head {h!r} was requested but {where} has no entry for it")
-            if h not in chosen:
-                chosen.append(h)
-        chosen = [h for h in HEADS if h in chosen]
-    if not chosen:
-        raise ValueError(f"no heads to fit; pass logits and targets for at least one of {HEADS}")
+    chosen = select_heads(logits.keys(), target.keys(), heads, purpose="fit")
 
     batch: dict[str, tuple[int, ...]] = {}
     for h in chosen:
