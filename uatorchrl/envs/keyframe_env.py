@@ -290,10 +290,7 @@ class ManiSkillKeyframeEnv(EnvBase):
         xyzw = pc["xyzw"][0].cpu()
         seg = pc["segmentation"][0, :, 0].cpu()
         valid = xyzw[:, 3] > 0.5
-        ground = [
-            i for i, a in self._env.segmentation_id_map.items() if getattr(a, "name", "") == _GROUND
-        ]
-        for gid in ground:
+        for gid in self._ground_ids:
             valid &= seg != gid
         xyz = torch.where(valid[:, None], xyzw[:, :3], torch.zeros(()))
         rgb = torch.where(valid[:, None], pc["rgb"][0].cpu(), torch.zeros((), dtype=torch.uint8))
@@ -344,6 +341,10 @@ class ManiSkillKeyframeEnv(EnvBase):
             # some tasks drift on repeated resets otherwise (field facts §4).
             self._env.reset(seed=seed, options=dict(reconfigure=True))
         self._show_markers()
+        # The scene (and its segmentation ids) is rebuilt at every reset: look them up once here.
+        self._ground_ids = [
+            i for i, a in self._env.segmentation_id_map.items() if getattr(a, "name", "") == _GROUND
+        ]
         self._planner = self._make_planner()
         self._keyframe = 0
         phrasings = self.spec_task.instructions

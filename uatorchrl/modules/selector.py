@@ -156,7 +156,6 @@ class _RowPlan:
 
     radius: int  # max |component| of any offset
     groups: tuple[tuple[int, tuple[tuple[int, int], ...]], ...]  # (e, ((di, dj), ...))
-    size: int  # number of offsets
 
 
 _PLANS: dict[tuple[float, str], _RowPlan] = {}
@@ -173,9 +172,7 @@ def _row_plan(tau: float, distance: Distance) -> _RowPlan:
         for ij, e in sorted(width.items()):
             by_e.setdefault(e, []).append(ij)
         radius = int(offsets.abs().max()) if len(offsets) else 0
-        _PLANS[key] = _RowPlan(
-            radius, tuple((e, tuple(v)) for e, v in sorted(by_e.items())), len(offsets)
-        )
+        _PLANS[key] = _RowPlan(radius, tuple((e, tuple(v)) for e, v in sorted(by_e.items())))
     return _PLANS[key]
 
 
