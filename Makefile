@@ -29,14 +29,13 @@ benchmark: $(STAMP)
 	$(BIN)/python benchmarks/temperature.py
 	$(BIN)/python benchmarks/env.py
 	$(BIN)/python benchmarks/actor.py
+	$(BIN)/python benchmarks/evaluate.py
 
+# The main job: the evaluation recipe with the shipped checkpoint and its temperatures, on a small
+# default (2 tasks x 5 held-out seeds x 3 strategies, 2 collector workers); prints the table.
+EVAL_CONFIG ?= recipes/configs/evaluate_small.yaml
 evaluate: $(STAMP)
-	@echo "make evaluate: the evaluation recipe (recipes/evaluate.py) and the shipped checkpoint"
-	@echo "have not landed yet (issues 4 and 5)."
-	@echo "What exists now: the keyframe environment and demos (recipes/generate_demos.py), the"
-	@echo "voxelizer, actor, TemperatureScaler, UncertaintyAwareSelector and decoder modules;"
-	@echo "see README.md, docs/environment.md and docs/performance.md."
-	@exit 2
+	$(BIN)/python recipes/evaluate.py --config $(EVAL_CONFIG) $(EVAL_ARGS)
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache .hypothesis

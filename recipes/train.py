@@ -6,7 +6,10 @@ fraction of the episodes (by episode seed) for validation, and trains a
 cross-entropies) and SE(3) augmentation. Scalars go to a torchrl ``CSVLogger`` under
 ``<out>/logs/scalars/``; ``<out>/checkpoint.pt`` (model, optimizer, step, config, instruction
 encoder vocabulary, RNG states, logger state) is written atomically every
-``--checkpoint-every`` steps and at the end. ``--resume`` continues from it.
+``--checkpoint-every`` steps and at the end. ``--resume`` continues from it. At the end the
+actor alone (float32 weights, config, vocabulary, tasks, metadata: data, steps, wall time, last
+validation metrics) is exported to ``<out>/policy.pt`` (:func:`uatorchrl.checkpoint.export_policy`),
+the file ``recipes/calibrate.py`` and ``recipes/evaluate.py`` read.
 
 Examples:
     python recipes/train.py --tasks PickCube-v1 --steps 2000 --out runs/pick
@@ -22,18 +25,21 @@ import math
 import os
 import random
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
 import torch
 from tensordict import LazyStackedTensorDict
 
+from uatorchrl.checkpoint import CheckpointError, export_policy
 from uatorchrl.data.demos import load_demos
 from uatorchrl.modules import VoxelActor, VoxelActorConfig, Voxelizer
 from uatorchrl.modules.instruction import WordEmbeddingEncoder
 from uatorchrl.training import bc_loss, head_metrics, instructions_of, prepare_batch
 
 CHECKPOINT = "checkpoint.pt"
+POLICY = "policy.pt"
 CHECKPOINT_FORMAT = 1
 OVERRIDES = (
     "voxels",
@@ -50,10 +56,6 @@ OVERRIDES = (
 """Config fields settable from the command line (``--feat-dim`` etc.)."""
 
 
-class CheckpointError(RuntimeError):
-    """A checkpoint that cannot be read, or that does not match this run."""
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The command-line parser of the recipe."""
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -65,6 +67,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--lr", type=float, default=5e-4)
     p.add_argument("--weight-decay", type=float, default=0.0)
+    p.add_argument(
+        "--lr-schedule",
+        choices=("constant", "cosine"),
+        default="constant",
+        help="cosine: linear warm-up, then cosine decay to 0 at --steps (a resume with a "
+        "different --steps re-times the decay from the current step on)",
+    )
+    p.add_argument("--warmup", type=int, default=0, help="linear warm-up steps (cosine only)")
     p.add_argument("--val-fraction", type=float, default=0.1, help="episodes held out per task")
     p.add_argument("--val-every", type=int, default=100, help="validate every N steps")
     p.add_argument("--log-every", type=int, default=10, help="log training scalars every N steps")
@@ -77,6 +87,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
+    p.add_argument(
+        "--plot-only", action="store_true", help="only (re)draw <out>/learning_curve.png"
+    )
     for name in OVERRIDES:
         kind = str if name == "decoder" else int
         p.add_argument(
@@ -183,6 +196,87 @@ def load_checkpoint(path: Path, config: VoxelActorConfig, tasks: list[str]) -> d
     return ckpt
 
 
+def read_scalars(out: str | os.PathLike) -> dict[str, list[tuple[int, float]]]:
+    """The run's logged scalars, ``{"train/loss": [(step, value), ...], ...}``, one value per
+    step (a resumed run may have logged a step twice; the later value wins)."""
+    root = Path(out) / "logs" / "scalars"
+    series: dict[str, list[tuple[int, float]]] = {}
+    for path in sorted(root.glob("*/*.csv")):
+        by_step: dict[int, float] = {}
+        for line in path.read_text().splitlines():
+            parts = line.split(",")
+            if len(parts) == 2:
+                by_step[int(float(parts[0]))] = float(parts[1])
+        series[f"{path.parent.name}/{path.stem}"] = sorted(by_step.items())
+    return series
+
+
+def plot_learning_curve(out: str | os.PathLike, title: str = "") -> Path:
+    """``<out>/learning_curve.png``: training and held-out loss, held-out translation error (cm)
+    and per-head accuracies against the step."""
+    import matplotlib  # noqa: PLC0415
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    s = read_scalars(out)
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4))
+    if "train/loss" in s:
+        steps, vals = zip(*s["train/loss"])
+        k = max(1, len(vals) // 100)  # a running mean over ~1 % of the run
+        smooth = [
+            sum(vals[max(0, i - k) : i + 1]) / len(vals[max(0, i - k) : i + 1])
+            for i in range(len(vals))
+        ]
+        axes[0].plot(steps, vals, color="#bbbbbb", lw=0.6, label="train (per step)")
+        axes[0].plot(steps, smooth, color="#1f77b4", label="train (running mean)")
+    if "val/loss" in s:
+        axes[0].plot(*zip(*s["val/loss"]), "o-", color="#d62728", label="held-out")
+    axes[0].set(xlabel="step", ylabel="loss (sum of head CEs)", title="loss")
+    axes[0].legend(frameon=False)
+    if "val/translation_error_cm" in s:
+        axes[1].plot(*zip(*s["val/translation_error_cm"]), "o-", color="#2ca02c")
+    axes[1].set(xlabel="step", ylabel="cm", title="held-out translation error")
+    for key, label in [
+        ("val/translation_acc", "translation (exact voxel)"),
+        ("val/rotation_axis_acc", "rotation (per axis)"),
+        ("val/gripper_acc", "gripper"),
+        ("val/collision_acc", "collision"),
+    ]:
+        if key in s:
+            axes[2].plot(*zip(*s[key]), "o-", label=label, ms=3)
+    axes[2].set(xlabel="step", ylabel="accuracy", title="held-out accuracy", ylim=(0, 1.02))
+    axes[2].legend(frameon=False, fontsize=8)
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    path = Path(out) / "learning_curve.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def learning_rate(step: int, args: argparse.Namespace) -> float:
+    """The learning rate of optimisation step ``step + 1`` (0-based ``step`` done so far).
+
+    Stateless (a function of the step), so a resumed run continues the same schedule.
+
+    Examples:
+        >>> a = argparse.Namespace(lr=1.0, lr_schedule="cosine", warmup=10, steps=110)
+        >>> learning_rate(0, a), learning_rate(9, a), round(learning_rate(60, a), 3)
+        (0.1, 1.0, 0.5)
+    """
+    if args.lr_schedule == "constant":
+        return args.lr
+    if step < args.warmup:
+        return args.lr * (step + 1) / args.warmup
+    span = max(args.steps - args.warmup, 1)
+    t = min(max(step - args.warmup, 0) / span, 1.0)
+    return args.lr * 0.5 * (1.0 + math.cos(math.pi * t))
+
+
 def _batches(td, size: int):
     for i in range(0, td.batch_size[0], size):
         yield td[i : i + size]
@@ -261,6 +355,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     gen = torch.Generator().manual_seed(args.seed)
     logger = CSVLogger(exp_name="logs", log_dir=str(out))
     step = 0
+    wall = 0.0  # training seconds summed over resumed segments
     if ckpt is not None:
         try:
             actor.load_state_dict(ckpt["model"])
@@ -268,6 +363,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         except (RuntimeError, ValueError, KeyError) as exc:
             raise CheckpointError(f"{ckpt_path} does not fit this model: {exc}") from exc
         step = int(ckpt["step"])
+        wall = float(ckpt.get("wall_seconds", 0.0))
         gen.set_state(ckpt["rng"]["generator"])
         torch.set_rng_state(ckpt["rng"]["torch"])
         random.setstate(ckpt["rng"]["python"])
@@ -287,6 +383,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
                 "model": actor.state_dict(),
                 "optimizer": opt.state_dict(),
                 "step": step,
+                "wall_seconds": wall + time.perf_counter() - t_start,
                 "config": dataclasses.asdict(cfg),
                 "encoder": enc_state,
                 "tasks": tasks,
@@ -302,6 +399,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
             ckpt_path,
         )
 
+    t_start = time.perf_counter()
     voxelizer = Voxelizer(cfg.voxels).to(args.device)
     n_train = train_kf.batch_size[0]
     dev_type = torch.device(args.device).type
@@ -321,6 +419,9 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         with torch.autocast(dev_type, torch.bfloat16, enabled=args.bf16):
             outputs = actor(td)
         loss, parts = bc_loss(outputs, labels)
+        lr = learning_rate(step, args)
+        for group in opt.param_groups:
+            group["lr"] = lr
         if not math.isfinite(loss.item()):
             raise FloatingPointError(f"non-finite loss {loss.item()} at step {step + 1}")
         opt.zero_grad(set_to_none=True)
@@ -331,6 +432,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         bar.set_postfix(loss=f"{loss.item():.3f}")
         if step % args.log_every == 0 or step == args.steps:
             logger.log_scalar("train/loss", loss.item(), step)
+            logger.log_scalar("train/lr", lr, step)
             for head, v in parts.items():
                 logger.log_scalar(f"train/loss_{head}", v.item(), step)
         if val_kf is not None and (step % args.val_every == 0 or step == args.steps):
@@ -342,18 +444,45 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     bar.close()
     if ckpt is not None and step == int(ckpt["step"]):
         save()
-    return {"step": step, "checkpoint": ckpt_path, "val": val_metrics}
+    policy_path = export_policy(
+        actor,
+        out / POLICY,
+        tasks=tasks,
+        metadata={
+            "steps": step,
+            "batch": args.batch,
+            "lr": args.lr,
+            "lr_schedule": args.lr_schedule,
+            "warmup": args.warmup,
+            "bf16": args.bf16,
+            "augment": not args.no_augment,
+            "demos": str(args.demos),
+            "split": args.split,
+            "train_keyframes": int(n_train),
+            "val_keyframes": int(val_kf.batch_size[0]) if val_kf is not None else 0,
+            "held_out_seeds": held,
+            "wall_seconds": round(wall + time.perf_counter() - t_start, 1),
+            "device": str(args.device),
+            "threads": torch.get_num_threads(),
+            "val": val_metrics,
+        },
+    )
+    return {"step": step, "checkpoint": ckpt_path, "policy": policy_path, "val": val_metrics}
 
 
 def main(argv: list[str] | None = None) -> int:
     """Command-line entry point."""
     args = build_parser().parse_args(argv)
+    if args.plot_only:
+        print(plot_learning_curve(args.out))
+        return 0
     try:
         result = train(args)
     except (CheckpointError, FileExistsError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(f"step {result['step']}; checkpoint {result['checkpoint']}; val {result['val']}")
+    print(f"learning curve: {plot_learning_curve(args.out)}")
     return 0
 
 

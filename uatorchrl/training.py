@@ -21,7 +21,7 @@ Examples:
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from typing import Any
 
 import torch
@@ -32,7 +32,7 @@ from uatorchrl.data.augmentation import BOUNDS_KEY, VALID_KEY, XYZ_KEY, se3_augm
 from uatorchrl.heads import HEADS, LOGITS_KEY, flatten_head, unflatten_translation_index
 from uatorchrl.modules.decoder import encode_action
 
-__all__ = ["bc_loss", "head_metrics", "instructions_of", "prepare_batch"]
+__all__ = ["bc_loss", "head_metrics", "instructions_of", "labelled_batches", "prepare_batch"]
 
 PROPRIO_KEY = ("observation", "proprio")
 RGB_KEY = ("observation", "point_cloud", "rgb")
@@ -216,3 +216,14 @@ def prepare_batch(
     labels = encode_action(action.cpu(), bounds.cpu(), cfg.voxels, cfg.rotation_bins)
     labels = {k: v.to(device) for k, v in labels.items()}
     return td, labels
+
+
+def labelled_batches(
+    keyframes: TensorDictBase, voxelizer, cfg, size: int = 8
+) -> Iterator[TensorDict]:
+    """Un-augmented actor inputs with ``("target", head)`` labels, ``size`` keyframes at a time
+    (what :func:`~uatorchrl.calibration.temperature_fit.collect_logits` reads)."""
+    for i in range(0, keyframes.batch_size[0], size):
+        td, labels = prepare_batch(keyframes[i : i + size], voxelizer, cfg, augment=False)
+        td["target"] = TensorDict(labels, batch_size=td.batch_size)
+        yield td

@@ -828,3 +828,19 @@ def load_demos(
     return LazyStackedTensorDict.lazy_stack(
         [ep[i] for ep in episodes for i in range(ep.shape[0])], 0
     )
+
+
+def first_episodes(keyframes: TensorDictBase, n: int) -> tuple[TensorDictBase, list[int]]:
+    """The keyframes of the ``n`` lowest-seed episodes of a :func:`load_demos` result, and those
+    seeds (e.g. the paper's 25 calibration demonstrations out of a larger calib split).
+
+    Raises:
+        ValueError: ``n < 1``.
+    """
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    seeds = [int(s) for s in keyframes["episode_seed"].flatten().tolist()]
+    chosen = sorted(set(seeds))[:n]
+    keep = set(chosen)
+    rows = [keyframes[i] for i, s in enumerate(seeds) if s in keep]
+    return LazyStackedTensorDict.lazy_stack(rows, 0), chosen

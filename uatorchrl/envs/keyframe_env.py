@@ -131,9 +131,14 @@ class ManiSkillKeyframeEnv(EnvBase):
         render_backend: ``"cpu"`` (software Vulkan) or ``"gpu"``.
         strict_quaternion: raise on a non-unit quaternion instead of normalising it.
         seed: seed of the episode-seed generator (see :meth:`set_seed`).
+        episode_seeds: seeds for the next resets, in order (a reset that names its seed does
+            not consume one). Collectors reset without arguments, so this is how an evaluation
+            gives each collector worker its own list of held-out seeds; once the list is spent,
+            seeds come from the generator again.
 
     An episode's seed can be given per reset as ``env.reset(TensorDict(episode_seed=...))``;
-    otherwise it is drawn from the generator seeded by :meth:`set_seed`. The same episode seed
+    otherwise it is the next of ``episode_seeds``, or drawn from the generator seeded by
+    :meth:`set_seed`. The same episode seed
     reproduces the same initial scene exactly (the scene is rebuilt at every reset).
 
     Examples:
@@ -156,6 +161,7 @@ class ManiSkillKeyframeEnv(EnvBase):
         render_backend: str = "cpu",
         strict_quaternion: bool = False,
         seed: int | None = None,
+        episode_seeds: Sequence[int] | None = None,
         device: str | torch.device = "cpu",
     ) -> None:
         super().__init__(device=device, batch_size=torch.Size([]))
@@ -200,6 +206,7 @@ class ManiSkillKeyframeEnv(EnvBase):
         self._episode_seed = 0
         self._instruction = self.spec_task.instructions[instruction or 0]
         self._rng = np.random.default_rng(seed)
+        self._seed_queue = [int(x) for x in (episode_seeds or ())][::-1]  # pop() from the end
         self._make_specs()
 
     # ------------------------------------------------------------------ specs
@@ -333,6 +340,8 @@ class ManiSkillKeyframeEnv(EnvBase):
         seed = None
         if tensordict is not None and "episode_seed" in tensordict.keys():
             seed = int(tensordict.get("episode_seed").reshape(-1)[0])
+        if seed is None and self._seed_queue:
+            seed = self._seed_queue.pop()
         if seed is None:
             seed = int(self._rng.integers(0, 2**31 - 1))
         self._episode_seed = seed

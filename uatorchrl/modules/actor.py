@@ -9,10 +9,10 @@ tokens; the proprio vector is projected to ``C``, tiled and concatenated per tok
 
 Translation decoder (``VoxelActorConfig.decoder``):
 
-* ``"linear"`` (CPU default): a per-token ``Linear(2C -> patch^3)`` "pixel-shuffled" back to
+* ``"linear"``: a per-token ``Linear(2C -> patch^3)`` "pixel-shuffled" back to
   ``V^3``, plus a skip from the 1x1x1 conv features through a 1x1x1 conv.
-* ``"conv"`` (PerAct): ``ConvTranspose3d`` back to ``V^3``, concatenated with the 1x1x1 conv
-  features, then two 3x3x3 convs.
+* ``"conv"`` (PerAct, and the ``"cpu"`` default): ``ConvTranspose3d`` back to ``V^3``,
+  concatenated with the 1x1x1 conv features, then two 3x3x3 convs.
 
 Rotation, gripper and collision logits come from an MLP on ``[max-pool, mean-pool]`` of the
 output voxel tokens and the masked mean of the projected language tokens: ``3*R + 2 + 2``.
@@ -63,13 +63,12 @@ class VoxelActorConfig:
     Named configurations (:meth:`named`):
 
     * ``"cpu"`` (default): ``V = 48``, patch 4 (``12^3 = 1728`` tokens), ``C = 32`` (token
-      width 64), 256 x 128 latents, depth 4, 4 heads, ``decoder="linear"``; 1.09 M parameters
-      (1.27 M with ``decoder="conv"``). Measured on the 2-core development CPU (torch 2.13,
-      2 threads, float32) while other jobs kept the load average at 3.5-4.5, so an idle
-      machine should be roughly 2x faster: forward at batch 1 0.3-1.1 s; one Adam training
-      step at batch 8 3.5-6 s with ``"linear"`` against 8.5-11 s with ``"conv"`` (the
-      full-resolution 3x3x3 convs over ``48^3`` dominate, field facts §7). That makes
-      ``"linear"`` the CPU default; attention over 1728 tokens and 256 latents is not the cost.
+      width 64), 256 x 128 latents, depth 4, 4 heads, ``decoder="conv"``; 1.27 M parameters.
+      On CPU the full-resolution 3x3x3 convs of the decoder dominate a training step (field
+      facts §7): ``"linear"`` (1.09 M) steps ~2.4x faster, but measured side by side on the
+      six-task demos (2-core CPU, 1 thread each, bf16, batch 8) ``"conv"`` had the lower
+      held-out translation error and loss at equal wall time (11.4 cm / 12.8 at step 150 vs
+      ``"linear"`` 14.7 cm / 15.3 at step 300), so it is the default.
     * ``"peract"``: PerAct's sizes: ``V = 100``, patch 5 (``20^3`` tokens), ``C = 64``,
       2048 x 512 latents, depth 6, 8 heads, ``decoder="conv"``, a 77-token 512-wide default
       encoder (CLIP's shape); 26.2 M parameters. A GPU model (field facts §7: ~71 s per
@@ -111,7 +110,7 @@ class VoxelActorConfig:
     depth: int = 4
     heads: int = 4
     cross_heads: int = 1
-    decoder: str = "linear"
+    decoder: str = "conv"
     rotation_bins: int = 72
     lang_dim: int = 64
     max_tokens: int = 16

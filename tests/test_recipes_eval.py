@@ -1,0 +1,177 @@
+"""Smoke runs of recipes/calibrate.py, recipes/sweep.py and recipes/evaluate.py on tiny real data:
+a tiny untrained actor, two PushCube calibration demos, real ManiSkill episodes."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from uatorchrl.checkpoint import CheckpointError, export_policy, load_actor
+from uatorchrl.data.demos import generate_demos
+from uatorchrl.modules import TemperatureScaler, VoxelActor, VoxelActorConfig
+from uatorchrl.modules.instruction import WordEmbeddingEncoder
+
+ROOT = Path(__file__).resolve().parents[1]
+TASK = "PushCube-v1"
+TINY = VoxelActorConfig(
+    voxels=16, patch=4, feat_dim=8, n_latents=8, latent_dim=16, depth=1, heads=2, lang_dim=16
+)
+
+
+def _recipe(name: str):
+    spec = importlib.util.spec_from_file_location(f"recipe_{name}", ROOT / "recipes" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory):
+    torch.manual_seed(0)
+    actor = VoxelActor(TINY, encoder=WordEmbeddingEncoder(dim=16, max_tokens=16))
+    path = tmp_path_factory.mktemp("ckpt") / "policy.pt"
+    export_policy(actor, path, tasks=[TASK, "PickCube-v1"], metadata={"steps": 0})
+    return path
+
+
+@pytest.fixture(scope="module")
+def calib_demos(tmp_path_factory):
+    root = tmp_path_factory.mktemp("demos")
+    generate_demos(root, TASK, "calib", 3, progress=False)
+    return root
+
+
+def test_policy_checkpoint_round_trip_and_errors(tiny_checkpoint, tmp_path):
+    actor, info = load_actor(tiny_checkpoint)
+    assert info["tasks"] == [TASK, "PickCube-v1"] and actor.config == TINY
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a torch file")
+    with pytest.raises(CheckpointError, match="cannot read checkpoint"):
+        load_actor(bad)
+    ckpt = torch.load(tiny_checkpoint, weights_only=False)
+    ckpt["config"]["latent_dim"] = 32  # weights no longer fit the config
+    torch.save(ckpt, tmp_path / "mismatch.pt")
+    with pytest.raises(CheckpointError, match="do not fit its config"):
+        load_actor(tmp_path / "mismatch.pt")
+    torch.save({"weights": 1}, tmp_path / "other.pt")
+    with pytest.raises(CheckpointError, match="not an actor checkpoint"):
+        load_actor(tmp_path / "other.pt")
+    with pytest.raises(CheckpointError, match="no checkpoint at"):
+        load_actor(tmp_path / "missing.pt")
+
+
+@pytest.mark.sim
+def test_calibrate_and_sweep_smoke(tiny_checkpoint, calib_demos, tmp_path):
+    calibrate = _recipe("calibrate")
+    out = tmp_path / "cal"
+    argv = ["--checkpoint", str(tiny_checkpoint), "--demos", str(calib_demos), "--tasks", TASK]
+    assert calibrate.main(argv + ["--episodes", "3", "--out", str(out)]) == 0
+    scaler = TemperatureScaler.load(out / "temperatures.json")
+    assert scaler.tasks == (TASK,)
+    assert (out / "reliability" / f"{TASK}_translation.png").is_file()
+    rows = json.loads((out / "calibration.json").read_text())
+    assert {r["head"] for r in rows} == {"translation", "rotation", "gripper", "collision", "joint"}
+    joint = next(r for r in rows if r["head"] == "joint")
+    assert joint["nll_after"] <= joint["nll_before"] + 1e-9  # the fit minimises this NLL
+    assert "| task | head |" in (out / "calibration.md").read_text()
+    # a task without calibration demos: the error names the command that makes them
+    assert calibrate.main(argv[:-1] + ["PickCube-v1", "--out", str(out / "x")]) == 2
+
+    sweep = _recipe("sweep")
+    sel = tmp_path / "selector.json"
+    code = sweep.main(
+        argv + ["--episodes", "3", "--folds", "3", "--taus", "2", "5", "--out", str(sel)]
+    )
+    assert code == 0
+    res = json.loads(sel.read_text())
+    assert res["chosen"]["tau"] in (2.0, 5.0)
+    assert [c["method"] for c in res["candidates"]] == ["greedy", "exact", "exact"]
+    assert all(0.0 <= c["hit_rate"] <= 1.0 for c in res["candidates"])
+
+
+@pytest.mark.sim
+def test_evaluate_smoke_resume_and_errors(tiny_checkpoint, tmp_path, capsys):
+    evaluate = _recipe("evaluate")
+    temps = tmp_path / "temperatures.json"
+    TemperatureScaler(temperatures={TASK: 2.0}).save(temps)
+    out = tmp_path / "ev"
+    common = [
+        f"checkpoint={tiny_checkpoint}",
+        f"temperatures={temps}",
+        f"tasks=[{TASK}]",
+        "episodes=2",
+        "max_keyframes=1",
+        "workers=1",
+        "progress=false",
+        f"out={out}",
+    ]
+    assert evaluate.main(common) == 0
+    rows = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
+    assert len(rows) == 6
+    assert {(r["strategy"], r["seed"]) for r in rows} == {
+        (s, x)
+        for s in ("greedy", "ua-uncalibrated", "ua-calibrated")
+        for x in (2_000_000, 2_000_001)
+    }
+    assert all(r["keyframes"] == 1 for r in rows)
+    res = json.loads((out / "results.json").read_text())
+    assert res["per_task"][TASK]["greedy"]["episodes"] == 2
+    assert "ua-calibrated - greedy" in res["comparisons"]
+    assert (out / "figure2.png").is_file() and (out / "results.csv").is_file()
+
+    # resume: a torn last line is dropped and only that episode runs again
+    text = (out / "episodes.jsonl").read_text().splitlines()
+    (out / "episodes.jsonl").write_text("\n".join(text[:-1]) + "\n" + text[-1][:10])
+    capsys.readouterr()
+    assert evaluate.main(common) == 0
+    assert "5 of 6 episodes already" in capsys.readouterr().out
+    assert len((out / "episodes.jsonl").read_text().splitlines()) == 6
+    assert evaluate.main(common) == 0
+    assert "6 of 6 episodes already" in capsys.readouterr().out
+
+    # another tau: the greedy episodes are reused, the uncertainty-aware ones re-run
+    assert evaluate.main(common + ["tau=3"]) == 0
+    assert "2 of 6 episodes already" in capsys.readouterr().out
+    assert len((out / "episodes.jsonl").read_text().splitlines()) == 10
+    res = json.loads((out / "results.json").read_text())
+    assert res["per_task"][TASK]["ua-calibrated"]["episodes"] == 2  # only the tau = 3 rows count
+
+    # bad configurations are clear errors, and nothing is deleted
+    assert evaluate.main(common + ["tasks=[NoSuchTask-v1]"]) == 2
+    assert "unknown task" in capsys.readouterr().err
+    assert evaluate.main(common + ["tasks=[StackCube-v1]"]) == 2
+    assert "was trained on" in capsys.readouterr().err
+    assert evaluate.main(common + [f"temperatures={tmp_path / 'none.json'}"]) == 2
+    assert "not found" in capsys.readouterr().err
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"\x00" * 10)
+    assert evaluate.main(common + [f"checkpoint={bad}"]) == 2
+    assert "cannot read checkpoint" in capsys.readouterr().err
+    assert evaluate.main(common + ["episods=3"]) == 2
+    assert "unknown config key" in capsys.readouterr().err
+    assert len((out / "episodes.jsonl").read_text().splitlines()) == 10
+
+
+@pytest.mark.sim
+def test_evaluate_two_collector_workers(tiny_checkpoint, tmp_path):
+    evaluate = _recipe("evaluate")
+    out = tmp_path / "ev2"
+    args = [
+        f"checkpoint={tiny_checkpoint}",
+        f"tasks=[{TASK}]",
+        "strategies=[greedy]",
+        "episodes=3",
+        "max_keyframes=1",
+        "workers=2",
+        "progress=false",
+        f"out={out}",
+    ]
+    assert evaluate.main(args) == 0
+    rows = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
+    assert sorted(r["seed"] for r in rows) == [2_000_000, 2_000_001, 2_000_002]
