@@ -100,7 +100,11 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
 
 
 def load_config(path: str | os.PathLike | None, overrides: list[str]) -> dict[str, Any]:
-    """Defaults <- the YAML file <- the overrides; unknown keys are errors."""
+    """Defaults <- the YAML file <- the overrides; unknown keys are errors.
+
+    The overridden keys are listed under ``"_explicit"``: they also win over the values of a
+    ``selector`` file.
+    """
     cfg = dict(DEFAULTS)
     layers = []
     if path is not None:
@@ -116,6 +120,8 @@ def load_config(path: str | os.PathLike | None, overrides: list[str]) -> dict[st
                 f"unknown config key(s) {unknown} in {where}; the keys are {sorted(DEFAULTS)}"
             )
         cfg.update(layer)
+    # keys set on the command line win over the selector file's values
+    cfg["_explicit"] = sorted(layers[-1][1])
     return cfg
 
 
@@ -184,7 +190,7 @@ def resolve(cfg: dict[str, Any]) -> dict[str, Any]:
             )
         chosen = json.loads(sel_path.read_text()).get("chosen", {})
         for key in ("tau", "distance", "selection", "search_size"):
-            if key in chosen:
+            if key in chosen and key not in cfg.get("_explicit", ()):
                 cfg[key] = chosen[key]
     temps = cfg["temperatures"]
     if temps is None:
@@ -309,6 +315,7 @@ def summarise(cfg: dict[str, Any], rows: list[dict[str, Any]], out: Path) -> dic
                 "success": p,
                 "se": se,
                 "episodes": len(succ),
+                "keyframes": int(sum(kfs)),
                 "mean_keyframes": float(np.mean(kfs)) if kfs else float("nan"),
                 "planning_failures": int(sum(e["planning_failures"] for e in eps.values())),
                 "changed_keyframes": int(sum(e.get("changed", 0) for e in eps.values())),

@@ -88,6 +88,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     p.add_argument("--no-progress", action="store_true", help="no tqdm progress bar")
     p.add_argument(
+        "--logger",
+        choices=("csv", "tensorboard"),
+        default="csv",
+        help="torchrl logger (csv feeds learning_curve.png; tensorboard needs the package)",
+    )
+    p.add_argument(
         "--plot-only", action="store_true", help="only (re)draw <out>/learning_curve.png"
     )
     for name in OVERRIDES:
@@ -194,6 +200,25 @@ def load_checkpoint(path: Path, config: VoxelActorConfig, tasks: list[str]) -> d
             f"tasks differ from the checkpoint's ({path}): checkpoint {ckpt.get('tasks')}, now {tasks}"
         )
     return ckpt
+
+
+def make_logger(kind: str, out: Path):
+    """A torchrl logger writing under ``<out>/logs``: ``"csv"`` (``logs/scalars/<name>.csv``,
+    what :func:`read_scalars` and the learning curve read) or ``"tensorboard"``."""
+    if kind == "csv":
+        from torchrl.record.loggers.csv import CSVLogger  # noqa: PLC0415
+
+        return CSVLogger(exp_name="logs", log_dir=str(out))
+    import importlib.util  # noqa: PLC0415
+
+    if importlib.util.find_spec("tensorboard") is None:
+        raise ValueError(
+            "--logger tensorboard needs the tensorboard package: pip install tensorboard==2.20.0 "
+            "(or use the default --logger csv)"
+        )
+    from torchrl.record.loggers.tensorboard import TensorboardLogger  # noqa: PLC0415
+
+    return TensorboardLogger(exp_name="logs", log_dir=str(out / "tensorboard"))
 
 
 def read_scalars(out: str | os.PathLike) -> dict[str, list[tuple[int, float]]]:
@@ -314,7 +339,6 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         CheckpointError: ``--resume`` with a corrupt or mismatched checkpoint.
         FileExistsError: a checkpoint exists in ``--out`` and ``--resume`` was not given.
     """
-    from torchrl.record.loggers.csv import CSVLogger  # noqa: PLC0415
     from tqdm import tqdm  # noqa: PLC0415
 
     if args.threads:
@@ -353,7 +377,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     actor = VoxelActor(cfg, encoder=encoder).to(args.device)
     opt = torch.optim.Adam(actor.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     gen = torch.Generator().manual_seed(args.seed)
-    logger = CSVLogger(exp_name="logs", log_dir=str(out))
+    logger = make_logger(args.logger, out)
     step = 0
     wall = 0.0  # training seconds summed over resumed segments
     if ckpt is not None:
@@ -368,7 +392,8 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         torch.set_rng_state(ckpt["rng"]["torch"])
         random.setstate(ckpt["rng"]["python"])
         if "logger" in ckpt:
-            logger.load_state_dict(ckpt["logger"])
+            if ckpt.get("logger_type", "csv") == args.logger:
+                logger.load_state_dict(ckpt["logger"])
         if ckpt.get("held_out") != held:
             print(
                 f"warning: held-out episodes differ from the checkpoint's "
@@ -395,6 +420,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
                     "python": random.getstate(),
                 },
                 "logger": logger.state_dict(),
+                "logger_type": args.logger,
             },
             ckpt_path,
         )
@@ -478,7 +504,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         result = train(args)
-    except (CheckpointError, FileExistsError, FileNotFoundError) as exc:
+    except (CheckpointError, FileExistsError, FileNotFoundError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(f"step {result['step']}; checkpoint {result['checkpoint']}; val {result['val']}")

@@ -104,6 +104,7 @@ def test_evaluate_smoke_resume_and_errors(tiny_checkpoint, tmp_path, capsys):
     common = [
         f"checkpoint={tiny_checkpoint}",
         f"temperatures={temps}",
+        "selector=null",
         f"tasks=[{TASK}]",
         "episodes=2",
         "max_keyframes=1",
@@ -164,6 +165,7 @@ def test_evaluate_two_collector_workers(tiny_checkpoint, tmp_path):
     out = tmp_path / "ev2"
     args = [
         f"checkpoint={tiny_checkpoint}",
+        "selector=null",
         f"tasks=[{TASK}]",
         "strategies=[greedy]",
         "episodes=3",
@@ -175,3 +177,23 @@ def test_evaluate_two_collector_workers(tiny_checkpoint, tmp_path):
     assert evaluate.main(args) == 0
     rows = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
     assert sorted(r["seed"] for r in rows) == [2_000_000, 2_000_001, 2_000_002]
+
+
+def test_selector_file_and_explicit_overrides(tiny_checkpoint, tmp_path):
+    evaluate = _recipe("evaluate")
+    sel = tmp_path / "selector.json"
+    sel.write_text(
+        json.dumps({"chosen": {"tau": 2.0, "distance": "squared", "selection": "exact"}})
+    )
+    base = [f"checkpoint={tiny_checkpoint}", f"selector={sel}", "strategies=[greedy]"]
+    cfg = evaluate.resolve(evaluate.load_config(None, base))
+    assert (cfg["tau"], cfg["distance"]) == (2.0, "squared")
+    assert cfg["tasks"] == [TASK, "PickCube-v1"]  # the checkpoint's tasks by default
+    cfg = evaluate.resolve(evaluate.load_config(None, base + ["tau=4"]))
+    assert (cfg["tau"], cfg["distance"]) == (4, "squared")  # the command line wins
+    with pytest.raises(evaluate.ConfigError, match="selector file"):
+        evaluate.resolve(evaluate.load_config(None, base[:1] + [f"selector={tmp_path / 'x'}"]))
+    with pytest.raises(evaluate.ConfigError, match="not key=value"):
+        evaluate.load_config(None, ["episodes"])
+    with pytest.raises(evaluate.ConfigError, match="unknown strategy"):
+        evaluate.resolve(evaluate.load_config(None, base[:2] + ["strategies=[boltzmann]"]))

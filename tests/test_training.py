@@ -310,6 +310,13 @@ def test_train_recipe_runs_resumes_and_checks_checkpoints(demo_root, tmp_path):
     assert res["step"] == 5
     assert torch.load(ckpt_path, weights_only=False)["step"] == 5
     assert _csv_steps(loss_csv) == [1, 2, 3, 4, 5]
+    # the exported policy loads on its own and carries the run's facts
+    from uatorchrl.checkpoint import load_actor
+
+    actor, info = load_actor(out / "policy.pt")
+    assert info["metadata"]["steps"] == 5 and info["metadata"]["wall_seconds"] > 0
+    assert actor.config.voxels == 16
+    assert recipe.plot_learning_curve(out).exists()
 
     # resuming is exact: 3 + 2 steps == 5 steps straight
     straight = tmp_path / "straight"
@@ -332,3 +339,23 @@ def test_train_recipe_runs_resumes_and_checks_checkpoints(demo_root, tmp_path):
         recipe.CheckpointError, match=r"cannot read checkpoint .*bad.*checkpoint\.pt"
     ):
         recipe.train(_args(recipe, demo_root, bad, "--steps=6", "--resume"))
+
+
+def test_read_scalars_keeps_the_last_value_of_a_repeated_step(tmp_path):
+    recipe = _recipe()
+    d = tmp_path / "logs" / "scalars" / "train"
+    d.mkdir(parents=True)
+    (d / "loss.csv").write_text("1,5.0\n2,4.0\n3,3.0\n2,4.5\n3,3.5\n4,2.0\n")
+    assert recipe.read_scalars(tmp_path)["train/loss"] == [(1, 5.0), (2, 4.5), (3, 3.5), (4, 2.0)]
+
+
+def test_cosine_schedule_hand_values():
+    import argparse
+
+    recipe = _recipe()
+    a = argparse.Namespace(lr=2.0, lr_schedule="cosine", warmup=4, steps=104)
+    assert [recipe.learning_rate(s, a) for s in range(4)] == [0.5, 1.0, 1.5, 2.0]
+    assert recipe.learning_rate(54, a) == pytest.approx(1.0)  # half-way through the decay
+    assert recipe.learning_rate(104, a) == pytest.approx(0.0, abs=1e-12)
+    a.lr_schedule = "constant"
+    assert recipe.learning_rate(50, a) == 2.0
