@@ -8,8 +8,8 @@ one Adam step on the summed cross-entropy of the four heads at batch 8 (fp32 and
 
 Usage::
 
-    python benchmarks/actor.py                    # the "cpu" configuration
-    python benchmarks/actor.py --config cpu --repeats 5 --json out.json
+    python benchmarks/actor.py                    # the "cpu" configuration, conv vs linear decoder
+    python benchmarks/actor.py --config cpu --decoders conv --repeats 5 --json out.json
 """
 
 from __future__ import annotations
@@ -66,36 +66,27 @@ def median_time(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--config", default="cpu")
-    ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--batch", type=int, default=8)
-    ap.add_argument("--json", default=None)
-    args = ap.parse_args()
-    print(machine_line())
-    cfg = VoxelActorConfig.named(args.config)
+def bench(cfg: VoxelActorConfig, batch_size: int, repeats: int) -> dict:
+    """Decision latency (batch 1) and training throughput (batch ``batch_size``) of one config."""
     actor = VoxelActor.from_config(cfg)
     voxelizer = Voxelizer(voxels=cfg.voxels)
     selector = UncertaintyAwareSelector(method="exact", tau=5.0, logits_key="logits")
-    print(f"config {args.config}: V={cfg.voxels}, {actor.param_count():,} parameters")
-
     one = observation(1)[0]
     actor.eval()
     with torch.no_grad():
-        t_vox = median_time(lambda: voxelizer(one.clone()), args.repeats)
+        t_vox = median_time(lambda: voxelizer(one.clone()), repeats)
         grid = voxelizer(one.clone())
-        t_fwd = median_time(lambda: actor(grid.clone()), args.repeats)
+        t_fwd = median_time(lambda: actor(grid.clone()), repeats)
         logits = actor(grid.clone())
-        t_sel = median_time(lambda: selector(logits.clone()), args.repeats)
+        t_sel = median_time(lambda: selector(logits.clone()), repeats)
     decision = t_vox + t_fwd + t_sel
 
-    batch = voxelizer(observation(args.batch, seed=1))
+    batch = voxelizer(observation(batch_size, seed=1))
     labels = {
-        "translation": torch.randint(0, cfg.voxels, (args.batch, 3)),
-        "rotation": torch.randint(0, cfg.rotation_bins, (args.batch, 3)),
-        "gripper": torch.randint(0, 2, (args.batch,)),
-        "collision": torch.randint(0, 2, (args.batch,)),
+        "translation": torch.randint(0, cfg.voxels, (batch_size, 3)),
+        "rotation": torch.randint(0, cfg.rotation_bins, (batch_size, 3)),
+        "gripper": torch.randint(0, 2, (batch_size,)),
+        "collision": torch.randint(0, 2, (batch_size,)),
     }
     actor.train()
     opt = torch.optim.Adam(actor.parameters(), lr=1e-4)
@@ -107,32 +98,61 @@ def main() -> None:
         loss.backward()
         opt.step()
 
-    t_step = median_time(lambda: step(False), max(2, args.repeats // 2))
-    t_step_bf16 = median_time(lambda: step(True), max(2, args.repeats // 2))
-    res = {
-        "config": args.config,
+    t_step = median_time(lambda: step(False), max(2, repeats // 2))
+    t_step_bf16 = median_time(lambda: step(True), max(2, repeats // 2))
+    return {
+        "decoder": cfg.decoder,
         "parameters": actor.param_count(),
         "voxelize_ms": 1e3 * t_vox,
         "forward_ms": 1e3 * t_fwd,
         "select_ms": 1e3 * t_sel,
         "decision_ms": 1e3 * decision,
         "train_step_s": t_step,
-        "train_samples_per_s": args.batch / t_step,
+        "train_samples_per_s": batch_size / t_step,
         "train_step_bf16_s": t_step_bf16,
-        "train_samples_per_s_bf16": args.batch / t_step_bf16,
+        "train_samples_per_s_bf16": batch_size / t_step_bf16,
     }
-    print(
-        f"decision (batch 1): voxelize {res['voxelize_ms']:.1f} ms + forward {res['forward_ms']:.1f} ms "
-        f"+ select {res['select_ms']:.1f} ms = {res['decision_ms']:.1f} ms (target <= 150 ms)"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--config", default="cpu")
+    ap.add_argument(
+        "--decoders", nargs="+", default=["conv", "linear"], help="translation decoders to compare"
     )
-    print(
-        f"training (batch {args.batch}): fp32 {t_step:.2f} s/step = {res['train_samples_per_s']:.1f} "
-        f"samples/s; bf16 autocast {t_step_bf16:.2f} s/step = {res['train_samples_per_s_bf16']:.1f} "
-        f"samples/s ({t_step / t_step_bf16:.2f}x)"
-    )
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--batch", type=int, default=8)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    print(machine_line())
+    results = []
+    for dec in args.decoders:
+        cfg = VoxelActorConfig.named(args.config, decoder=dec)
+        res = bench(cfg, args.batch, args.repeats)
+        results.append(res)
+        print(
+            f"config {args.config}, decoder {dec}: V={cfg.voxels}, {res['parameters']:,} parameters"
+        )
+        print(
+            f"  decision (batch 1): voxelize {res['voxelize_ms']:.1f} ms + forward "
+            f"{res['forward_ms']:.1f} ms + select {res['select_ms']:.1f} ms = "
+            f"{res['decision_ms']:.1f} ms (target <= 150 ms)"
+        )
+        print(
+            f"  training (batch {args.batch}): fp32 {res['train_step_s']:.2f} s/step = "
+            f"{res['train_samples_per_s']:.1f} samples/s; bf16 autocast "
+            f"{res['train_step_bf16_s']:.2f} s/step = {res['train_samples_per_s_bf16']:.1f} "
+            f"samples/s ({res['train_step_s'] / res['train_step_bf16_s']:.2f}x)"
+        )
+    if len(results) > 1:
+        a, b = results[0], results[1]
+        print(
+            f"{a['decoder']} / {b['decoder']}: decision {a['decision_ms'] / b['decision_ms']:.2f}x, "
+            f"bf16 train step {a['train_step_bf16_s'] / b['train_step_bf16_s']:.2f}x"
+        )
     if args.json:
         with open(args.json, "w") as f:
-            json.dump(res, f, indent=1)
+            json.dump({"config": args.config, "results": results}, f, indent=1)
 
 
 if __name__ == "__main__":

@@ -115,8 +115,8 @@ def calibrate(args: argparse.Namespace) -> dict[str, Any]:
                     "episodes": len(seeds),
                     "keyframes": int(kf.batch_size[0]),
                     "temperature": t_head if not isinstance(t_head, dict) else "",
-                    "nll_before": before[head].nll,
-                    "nll_after": after[head].nll,
+                    "nll_before": max(before[head].nll, 0.0),  # -1e-12 is float noise
+                    "nll_after": max(after[head].nll, 0.0),
                     "ece_before": before[head].ece,
                     "ece_after": after[head].ece,
                     "accuracy": float(

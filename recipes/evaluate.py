@@ -26,7 +26,6 @@ import csv
 import hashlib
 import json
 import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -457,16 +456,9 @@ def markdown_table(cfg, table, average, comparisons) -> str:
 
 
 def _machine() -> dict[str, Any]:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    n = os.cpu_count()
-    return {"cpu": cpu, "cores": n, "summary": f"{cpu}, {n} cores"}
+    from uatorchrl.machine import cpu_model, machine_summary  # noqa: PLC0415
+
+    return {"cpu": cpu_model(), "cores": os.cpu_count(), "summary": machine_summary()}
 
 
 def _seeds(cfg: dict[str, Any]) -> list[int]:

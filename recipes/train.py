@@ -34,6 +34,7 @@ from tensordict import LazyStackedTensorDict
 
 from uatorchrl.checkpoint import CheckpointError, export_policy
 from uatorchrl.data.demos import load_demos
+from uatorchrl.machine import machine_summary
 from uatorchrl.modules import VoxelActor, VoxelActorConfig, Voxelizer
 from uatorchrl.modules.instruction import WordEmbeddingEncoder
 from uatorchrl.training import bc_loss, head_metrics, instructions_of, prepare_batch
@@ -245,6 +246,16 @@ def plot_learning_curve(out: str | os.PathLike, title: str = "") -> Path:
     import matplotlib.pyplot as plt  # noqa: PLC0415
 
     s = read_scalars(out)
+    if not title:
+        meta = {}
+        policy = Path(out) / POLICY
+        if policy.is_file():
+            meta = torch.load(policy, map_location="cpu", weights_only=False).get("metadata", {})
+        title = f"{Path(out).name}: {meta.get('steps', '?')} steps, batch {meta.get('batch', '?')}"
+        if meta.get("machine"):
+            title += f"; trained on {meta['machine']}"
+        if meta.get("wall_seconds"):
+            title += f", {meta['wall_seconds'] / 60:.0f} min"
     fig, axes = plt.subplots(1, 3, figsize=(14, 4))
     if "train/loss" in s:
         steps, vals = zip(*s["train/loss"])
@@ -490,6 +501,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
             "wall_seconds": round(wall + time.perf_counter() - t_start, 1),
             "device": str(args.device),
             "threads": torch.get_num_threads(),
+            "machine": machine_summary(),
             "val": val_metrics,
         },
     )
