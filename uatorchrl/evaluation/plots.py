@@ -70,7 +70,8 @@ def plot_success_bars(
     ax.set_xticks(x)
     ax.set_xticklabels([t.removesuffix("-v1") for t in tasks], rotation=25, ha="right")
     ax.set_ylabel("success rate (%)")
-    ax.set_ylim(0, 105)
+    ax.set_ylim(0, 118)  # headroom for the legend above the 100 % line
+    ax.set_yticks(range(0, 101, 20))
     ax.set_title(title)
     ax.legend(frameon=False, ncol=len(strategies), loc="upper left")
     ax.grid(axis="y", alpha=0.3)
