@@ -30,13 +30,11 @@ import torch
 
 from uatorchrl.calibration.metrics import calibration_report
 from uatorchrl.calibration.reliability import plot_reliability_diagram
-from uatorchrl.calibration.temperature_fit import collect_logits
 from uatorchrl.checkpoint import CheckpointError, load_actor
-from uatorchrl.data.demos import first_episodes, load_demos
 from uatorchrl.data.splits import CALIB_EPISODES
 from uatorchrl.heads import HEADS
-from uatorchrl.modules import TemperatureScaler, Voxelizer
-from uatorchrl.training import labelled_batches
+from uatorchrl.modules import TemperatureScaler
+from uatorchrl.training import calibration_set
 
 TEMPERATURES = "temperatures.json"
 REPORT_HEADS = ("translation", "rotation", "gripper", "collision", "joint")
@@ -84,21 +82,13 @@ def calibrate(args: argparse.Namespace) -> dict[str, Any]:
         )
     out = Path(args.out) if args.out else Path(args.checkpoint).parent / "calibration"
     out.mkdir(parents=True, exist_ok=True)
-    cfg = actor.config
-    voxelizer = Voxelizer(cfg.voxels)
     scaler = TemperatureScaler(per_head=args.per_head)
     rows: list[dict[str, Any]] = []
     for task in tasks:
-        try:
-            kf = load_demos(args.demos, task, args.split)
-        except FileNotFoundError as exc:
-            raise FileNotFoundError(
-                f"{exc}; generate them with: python recipes/generate_demos.py --tasks {task} "
-                f"--split {args.split} --episodes {args.episodes} --out {args.demos}"
-            ) from exc
-        kf, seeds = first_episodes(kf, args.episodes)
         t0 = time.perf_counter()
-        cache = collect_logits(actor, labelled_batches(kf, voxelizer, cfg, args.batch), HEADS)
+        kf, seeds, cache = calibration_set(
+            actor, args.demos, task, args.split, args.episodes, args.batch
+        )
         fit = scaler.fit(task, cache.logits, cache.target, n_bins=args.bins)
         temps = scaler.temperature(task)
         scaled = {

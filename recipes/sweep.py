@@ -26,14 +26,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from uatorchrl.calibration.temperature_fit import collect_logits, fit_temperature
+from uatorchrl.calibration.temperature_fit import fit_temperature
 from uatorchrl.checkpoint import CheckpointError, load_actor
-from uatorchrl.data.demos import first_episodes, load_demos
 from uatorchrl.data.splits import CALIB_EPISODES
-from uatorchrl.heads import HEADS, unflatten_translation_index
-from uatorchrl.modules import Voxelizer
+from uatorchrl.heads import unflatten_translation_index
 from uatorchrl.modules.selector import select_voxel
-from uatorchrl.training import labelled_batches
+from uatorchrl.training import calibration_set
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -103,16 +101,15 @@ def sweep(args: argparse.Namespace) -> dict[str, Any]:
         raise ValueError(f"--folds must be >= 2, got {args.folds}")
     actor, info = load_actor(args.checkpoint)
     tasks = list(args.tasks or info["tasks"])
-    cfg = actor.config
-    vox = Voxelizer(cfg.voxels)
     cands = candidates(args)
     per_task: dict[str, list[list[float]]] = {}
     for task in tasks:
-        kf, seeds = first_episodes(load_demos(args.demos, task, args.split), args.episodes)
+        kf, seeds, cache = calibration_set(
+            actor, args.demos, task, args.split, args.episodes, args.batch
+        )
         if len(seeds) < args.folds:
             raise ValueError(f"{task}: {len(seeds)} episodes cannot make {args.folds} folds")
         ep_of = np.array([int(s) for s in kf["episode_seed"].flatten().tolist()])
-        cache = collect_logits(actor, labelled_batches(kf, vox, cfg, args.batch), HEADS)
         scores = [[] for _ in cands]  # per candidate: hits over every held-out keyframe
         for fold in _folds(seeds, args.folds):
             test = torch.from_numpy(np.isin(ep_of, fold))

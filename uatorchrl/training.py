@@ -227,3 +227,30 @@ def labelled_batches(
         td, labels = prepare_batch(keyframes[i : i + size], voxelizer, cfg, augment=False)
         td["target"] = TensorDict(labels, batch_size=td.batch_size)
         yield td
+
+
+def calibration_set(actor, root, task: str, split: str, episodes: int, batch: int = 8):
+    """The actor's cached logits on the first ``episodes`` demos of ``task``/``split``.
+
+    Returns:
+        ``(keyframes, seeds, cache)``: the keyframes used, their episode seeds and a
+        :class:`~uatorchrl.calibration.temperature_fit.LogitCache` of the four heads.
+
+    Raises:
+        FileNotFoundError: no such demos (the message names the command that makes them).
+    """
+    from uatorchrl.calibration.temperature_fit import collect_logits  # noqa: PLC0415
+    from uatorchrl.data.demos import first_episodes, load_demos  # noqa: PLC0415
+    from uatorchrl.modules.voxelizer import Voxelizer  # noqa: PLC0415
+
+    try:
+        kf = load_demos(root, task, split)
+    except FileNotFoundError as exc:
+        raise FileNotFoundError(
+            f"{exc}; generate them with: python recipes/generate_demos.py --tasks {task} "
+            f"--split {split} --episodes {episodes} --out {root}"
+        ) from exc
+    kf, seeds = first_episodes(kf, episodes)
+    cfg = actor.config
+    batches = labelled_batches(kf, Voxelizer(cfg.voxels), cfg, batch)
+    return kf, seeds, collect_logits(actor, batches, HEADS)
