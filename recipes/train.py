@@ -32,7 +32,7 @@ from typing import Any
 import torch
 from tensordict import LazyStackedTensorDict
 
-from uatorchrl.checkpoint import CheckpointError, export_policy
+from uatorchrl.checkpoint import CheckpointError, atomic_save, export_policy, read_checkpoint
 from uatorchrl.data.demos import load_demos
 from uatorchrl.machine import machine_summary
 from uatorchrl.modules import VoxelActor, VoxelActorConfig, Voxelizer
@@ -159,12 +159,6 @@ def load_keyframes(args: argparse.Namespace, tasks: list[str]):
     return stack(train, 0), (stack(val, 0) if val else None), held, instructions
 
 
-def _atomic_save(obj: Any, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
 def load_checkpoint(path: Path, config: VoxelActorConfig, tasks: list[str]) -> dict[str, Any]:
     """Read and check a checkpoint.
 
@@ -172,12 +166,7 @@ def load_checkpoint(path: Path, config: VoxelActorConfig, tasks: list[str]) -> d
         CheckpointError: the file is unreadable / not a checkpoint, or its config or tasks
             differ from this run's (the differing fields are named).
     """
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:  # noqa: BLE001 - any unpickling failure means a corrupt file
-        raise CheckpointError(
-            f"cannot read checkpoint {path}: {type(exc).__name__}: {exc}"
-        ) from exc
+    ckpt = read_checkpoint(path)  # unreadable / not an actor checkpoint: CheckpointError
     need = ("format", "model", "optimizer", "step", "config", "encoder", "rng")
     if not isinstance(ckpt, dict) or any(k not in ckpt for k in need):
         got = sorted(ckpt) if isinstance(ckpt, dict) else type(ckpt).__name__
@@ -413,7 +402,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
             )
 
     def save() -> None:
-        _atomic_save(
+        atomic_save(
             {
                 "format": CHECKPOINT_FORMAT,
                 "model": actor.state_dict(),

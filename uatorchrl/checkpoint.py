@@ -36,7 +36,14 @@ import torch
 from uatorchrl.modules.actor import VoxelActor, VoxelActorConfig
 from uatorchrl.modules.instruction import WordEmbeddingEncoder
 
-__all__ = ["CheckpointError", "encoder_state", "export_policy", "load_actor", "read_checkpoint"]
+__all__ = [
+    "CheckpointError",
+    "atomic_save",
+    "encoder_state",
+    "export_policy",
+    "load_actor",
+    "read_checkpoint",
+]
 
 POLICY_FORMAT = 1
 """Version of the policy-checkpoint layout written by :func:`export_policy`."""
@@ -56,7 +63,8 @@ def encoder_state(encoder: WordEmbeddingEncoder) -> dict[str, Any]:
     }
 
 
-def _atomic_save(obj: Any, path: Path) -> None:
+def atomic_save(obj: Any, path: Path) -> None:
+    """``torch.save`` to a temporary file beside ``path``, then rename: never a half-written file."""
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     torch.save(obj, tmp)
     os.replace(tmp, path)
@@ -88,7 +96,7 @@ def export_policy(
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().float().cpu().clone() for k, v in actor.state_dict().items()}
-    _atomic_save(
+    atomic_save(
         {
             "format": "uatorchrl-policy",
             "version": POLICY_FORMAT,
