@@ -12,7 +12,7 @@ $(STAMP): pyproject.toml scripts/setup_vulkan.sh
 	$(BIN)/pip install -q --upgrade pip
 	# CPU torch first, so that no dependency resolves a multi-GB CUDA build.
 	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e ".[dev]"
+	$(BIN)/pip install -q -e ".[dev,ray]"
 	# ManiSkill renders through Vulkan: install CPU Vulkan (Mesa, bookworm-backports) if no device renders.
 	bash scripts/setup_vulkan.sh $(BIN)/python
 	touch $(STAMP)

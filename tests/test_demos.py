@@ -7,7 +7,6 @@ stored keyframes, so they cost no simulation.
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import shutil
 import subprocess
@@ -16,11 +15,13 @@ from pathlib import Path
 
 import pytest
 import torch
-from tensordict import MemoryMappedTensor
+from tensordict import MemoryMappedTensor, TensorDict
 
+from uatorchrl.cli import run
 from uatorchrl.data import demos as demos_mod
 from uatorchrl.data.demos import (
     DemoGenerationError,
+    DemosNotFoundError,
     DemoWriter,
     generate_demos,
     load_demos,
@@ -77,7 +78,9 @@ def test_unknown_split_is_a_clear_error(tmp_path):
 
 def test_missing_directory_is_a_clear_error(tmp_path):
     root = tmp_path / "nowhere"
-    with pytest.raises(FileNotFoundError, match="generate_demos.py") as info:
+    with pytest.raises(
+        DemosNotFoundError, match=r"uatorchrl demos tasks=\[PickCube-v1\] split=calib"
+    ) as info:
         load_demos(root, TASK, SPLIT)
     assert str(root) in str(info.value)
 
@@ -118,6 +121,17 @@ def _stub_recorder(episode_td, fail=(), calls=None):
         return ExpertEpisode(TASK, seed, success=True, keyframes=kfs)
 
     return record
+
+
+def _stub_replay(monkeypatch, fail=()):
+    """Replays stubbed too: a stub expert's keyframes come from another seed's episode, so a real
+    replay would fail; ``fail`` lists the seeds whose replay should fail."""
+
+    def replay(env, seed, actions):
+        ok = torch.tensor([[seed not in fail]])
+        return TensorDict({"next": {"success": ok}}, batch_size=[1])
+
+    monkeypatch.setattr(demos_mod, "replay_episode", replay)
 
 
 def test_generate_and_load(demo_root, env):
@@ -206,6 +220,7 @@ def test_resume_records_only_missing_and_cleans_partial(demo_root, env, tmp_path
     monkeypatch.setattr(
         demos_mod, "record_expert_episode", lambda e, s: calls.append(s) or real(e, s)
     )
+    _stub_replay(monkeypatch)
     summary = generate_demos(root, TASK, SPLIT, 3, env=env, progress=False)
     first = demo_root[1].kept
     assert not set(calls) & set(first)  # finished seeds are not run again
@@ -230,6 +245,7 @@ def test_failed_experts_are_skipped_and_listed(demo_root, env, tmp_path, monkeyp
     monkeypatch.setattr(
         demos_mod, "record_expert_episode", _stub_recorder(template, fail={BASE + 1}, calls=calls)
     )
+    _stub_replay(monkeypatch)
     summary = generate_demos(root, TASK, SPLIT, 2, env=env, progress=False)
     assert summary.kept == [BASE, BASE + 2] and summary.skipped == [BASE + 1]
     assert summary.attempted == 3 and calls == [BASE, BASE + 1, BASE + 2]
@@ -246,14 +262,34 @@ def test_failed_experts_are_skipped_and_listed(demo_root, env, tmp_path, monkeyp
         "record_expert_episode",
         _stub_recorder(template, fail=set(range(BASE, BASE + 99))),
     )
+    _stub_replay(monkeypatch)
     with pytest.raises(DemoGenerationError, match=r"only 2 of 5 .*max_attempts=4"):
         generate_demos(root, TASK, SPLIT, 5, env=env, max_attempts=4, progress=False)
+
+
+def test_failed_replays_are_skipped_and_listed(demo_root, env, tmp_path, monkeypatch):
+    template = load_episodes(demo_root[0], TASK, SPLIT)[0]
+    root = tmp_path / "demos"
+    monkeypatch.setattr(demos_mod, "record_expert_episode", _stub_recorder(template))
+    _stub_replay(monkeypatch, fail={BASE})
+    summary = generate_demos(root, TASK, SPLIT, 2, env=env, progress=False)
+    assert summary.kept == [BASE + 1, BASE + 2] and summary.skipped == [BASE]
+    entry = load_manifest(root)["tasks"][TASK]["splits"][SPLIT]
+    assert entry["skipped"][str(BASE)]["reason"].startswith("replay failed")
+    assert entry["summary"]["replay_failed"] == 1 and entry["summary"]["seeds_tried"] == 3
+    assert all(e["replayed"] for e in entry["kept"].values())
+    # verify_replay=False keeps an expert success without replaying it
+    other = tmp_path / "other"
+    summary = generate_demos(other, TASK, SPLIT, 1, env=env, progress=False, verify_replay=False)
+    assert summary.kept == [BASE]
+    assert not load_manifest(other)["tasks"][TASK]["splits"][SPLIT]["kept"][str(BASE)]["replayed"]
 
 
 def test_interrupted_write_leaves_no_half_episode(demo_root, env, tmp_path, monkeypatch):
     template = load_episodes(demo_root[0], TASK, SPLIT)[0]
     root = tmp_path / "demos"
     monkeypatch.setattr(demos_mod, "record_expert_episode", _stub_recorder(template))
+    _stub_replay(monkeypatch)
     real_write = demos_mod._write_json_atomic
 
     def interrupt(path, data):
@@ -276,10 +312,12 @@ def test_episodes_of_another_schema_are_refused(demo_root, env, tmp_path, monkey
     template = load_episodes(demo_root[0], TASK, SPLIT)[0]
     root = tmp_path / "demos"
     monkeypatch.setattr(demos_mod, "record_expert_episode", _stub_recorder(template))
+    _stub_replay(monkeypatch)
     generate_demos(root, TASK, SPLIT, 1, env=env, progress=False)
     changed = template.clone()
     changed.set(("observation", "extra"), torch.zeros(changed.shape[0], 2))
     monkeypatch.setattr(demos_mod, "record_expert_episode", _stub_recorder(changed))
+    _stub_replay(monkeypatch)
     with pytest.raises(ValueError, match="other entries.*observation/extra"):
         generate_demos(root, TASK, SPLIT, 2, env=env, progress=False)
     assert len(load_episodes(root, TASK, SPLIT)) == 1
@@ -293,6 +331,7 @@ def test_resume_refuses_a_changed_task_spec(demo_root, env, tmp_path, monkeypatc
     root = _copy(demo_root, tmp_path)
     template = load_episodes(root, TASK, SPLIT)[0]
     monkeypatch.setattr(demos_mod, "record_expert_episode", _stub_recorder(template))
+    _stub_replay(monkeypatch)
     path = root / "manifest.json"
     manifest = json.loads(path.read_text())
     manifest["tasks"][TASK]["task_spec"]["notes"] = "edited"  # documentation: allowed
@@ -318,6 +357,7 @@ def test_version_and_format_mismatch(demo_root, env, tmp_path, monkeypatch):
         "record_expert_episode",
         _stub_recorder(load_episodes(root, TASK, SPLIT, check_versions=False)[0]),
     )
+    _stub_replay(monkeypatch)
     with pytest.raises(ValueError, match="package versions.*mani_skill"):
         generate_demos(root, TASK, SPLIT, 3, env=env, progress=False)
     manifest["format_version"] = 999
@@ -326,20 +366,15 @@ def test_version_and_format_mismatch(demo_root, env, tmp_path, monkeypatch):
         load_demos(root, TASK, SPLIT)
 
 
-def test_recipe_resumes_without_simulating(demo_root, tmp_path, monkeypatch, capsys):
+def test_command_resumes_without_simulating(demo_root, tmp_path, monkeypatch, capsys):
     root = _copy(demo_root, tmp_path)
-    spec = importlib.util.spec_from_file_location(
-        "generate_demos", REPO / "recipes" / "generate_demos.py"
-    )
-    recipe = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(recipe)
     monkeypatch.setattr(DemoWriter, "make_env", lambda self: pytest.fail("nothing to record"))
-    rc = recipe.main(
-        ["--tasks", TASK, "--split", SPLIT, "--episodes", "2", "--out", str(root), "--no-progress"]
-    )
+    argv = [f"tasks=[{TASK}]", f"split={SPLIT}", "episodes=2", f"out={root}", "progress=false"]
+    rc = run("demos", argv)
     out = capsys.readouterr().out
     assert rc == 0 and f"{TASK}/{SPLIT}: kept 2/" in out and "keyframes/episode" in out
-    assert recipe.main(["--tasks", "NoSuchTask-v0", "--out", str(root)]) == 2
+    assert run("demos", ["tasks=[NoSuchTask-v0]", f"out={root}"]) == 2
+    assert "unknown task" in capsys.readouterr().err
 
 
 def test_replay_loaded_episode(demo_root, env):

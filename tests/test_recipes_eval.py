@@ -1,18 +1,21 @@
-"""Smoke runs of recipes/calibrate.py, recipes/sweep.py and recipes/evaluate.py on tiny real data:
-a tiny untrained actor, two PushCube calibration demos, real ManiSkill episodes."""
+"""Smoke runs of the calibrate, sweep and evaluate commands (``uatorchrl.cli``, what the recipes
+run) on tiny real data: a tiny untrained actor, PushCube calibration demos, real ManiSkill
+episodes."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import pytest
 import torch
 
 from uatorchrl.checkpoint import CheckpointError, export_policy, load_actor
+from uatorchrl.cli import run
+from uatorchrl.config import EvaluateConfig, load_config
 from uatorchrl.data.demos import generate_demos
+from uatorchrl.errors import ConfigError
+from uatorchrl.evaluation.evaluate import resolve
 from uatorchrl.modules import TemperatureScaler, VoxelActor, VoxelActorConfig
 from uatorchrl.modules.instruction import WordEmbeddingEncoder
 
@@ -21,14 +24,6 @@ TASK = "PushCube-v1"
 TINY = VoxelActorConfig(
     voxels=16, patch=4, feat_dim=8, n_latents=8, latent_dim=16, depth=1, heads=2, lang_dim=16
 )
-
-
-def _recipe(name: str):
-    spec = importlib.util.spec_from_file_location(f"recipe_{name}", ROOT / "recipes" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
 
 
 @pytest.fixture(scope="module")
@@ -68,10 +63,9 @@ def test_policy_checkpoint_round_trip_and_errors(tiny_checkpoint, tmp_path):
 
 @pytest.mark.sim
 def test_calibrate_and_sweep_smoke(tiny_checkpoint, calib_demos, tmp_path):
-    calibrate = _recipe("calibrate")
     out = tmp_path / "cal"
-    argv = ["--checkpoint", str(tiny_checkpoint), "--demos", str(calib_demos), "--tasks", TASK]
-    assert calibrate.main(argv + ["--episodes", "3", "--out", str(out)]) == 0
+    argv = [f"checkpoint={tiny_checkpoint}", f"demos={calib_demos}", f"tasks=[{TASK}]"]
+    assert run("calibrate", argv + ["episodes=3", f"out={out}"]) == 0
     scaler = TemperatureScaler.load(out / "temperatures.json")
     assert scaler.tasks == (TASK,)
     assert (out / "reliability" / f"{TASK}_translation.png").is_file()
@@ -81,13 +75,10 @@ def test_calibrate_and_sweep_smoke(tiny_checkpoint, calib_demos, tmp_path):
     assert joint["nll_after"] <= joint["nll_before"] + 1e-9  # the fit minimises this NLL
     assert "| task | head |" in (out / "calibration.md").read_text()
     # a task without calibration demos: the error names the command that makes them
-    assert calibrate.main(argv[:-1] + ["PickCube-v1", "--out", str(out / "x")]) == 2
+    assert run("calibrate", argv[:-1] + ["tasks=[PickCube-v1]", f"out={out / 'x'}"]) == 2
 
-    sweep = _recipe("sweep")
     sel = tmp_path / "selector.json"
-    code = sweep.main(
-        argv + ["--episodes", "3", "--folds", "3", "--taus", "2", "5", "--out", str(sel)]
-    )
+    code = run("sweep", argv + ["episodes=3", "folds=3", "taus=[2,5]", f"out={sel}"])
     assert code == 0
     res = json.loads(sel.read_text())
     assert res["chosen"]["tau"] in (2.0, 5.0)
@@ -97,22 +88,21 @@ def test_calibrate_and_sweep_smoke(tiny_checkpoint, calib_demos, tmp_path):
 
 @pytest.mark.sim
 def test_evaluate_smoke_resume_and_errors(tiny_checkpoint, tmp_path, capsys):
-    evaluate = _recipe("evaluate")
     temps = tmp_path / "temperatures.json"
     TemperatureScaler(temperatures={TASK: 2.0}).save(temps)
     out = tmp_path / "ev"
     common = [
         f"checkpoint={tiny_checkpoint}",
         f"temperatures={temps}",
-        "selector=null",
+        "selector_file=null",
         f"tasks=[{TASK}]",
         "episodes=2",
-        "max_keyframes=1",
-        "workers=1",
+        "collector.max_keyframes=1",
+        "collector.workers=1",
         "progress=false",
         f"out={out}",
     ]
-    assert evaluate.main(common) == 0
+    assert run("evaluate", common) == 0
     rows = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
     assert len(rows) == 6
     assert {(r["strategy"], r["seed"]) for r in rows} == {
@@ -130,70 +120,72 @@ def test_evaluate_smoke_resume_and_errors(tiny_checkpoint, tmp_path, capsys):
     text = (out / "episodes.jsonl").read_text().splitlines()
     (out / "episodes.jsonl").write_text("\n".join(text[:-1]) + "\n" + text[-1][:10])
     capsys.readouterr()
-    assert evaluate.main(common) == 0
+    assert run("evaluate", common) == 0
     assert "5 of 6 episodes already" in capsys.readouterr().out
     assert len((out / "episodes.jsonl").read_text().splitlines()) == 6
-    assert evaluate.main(common) == 0
+    assert run("evaluate", common) == 0
     assert "6 of 6 episodes already" in capsys.readouterr().out
 
     # another tau: the greedy episodes are reused, the uncertainty-aware ones re-run
-    assert evaluate.main(common + ["tau=3"]) == 0
+    assert run("evaluate", common + ["selector.tau=3"]) == 0
     assert "2 of 6 episodes already" in capsys.readouterr().out
     assert len((out / "episodes.jsonl").read_text().splitlines()) == 10
     res = json.loads((out / "results.json").read_text())
     assert res["per_task"][TASK]["ua-calibrated"]["episodes"] == 2  # only the tau = 3 rows count
 
     # bad configurations are clear errors, and nothing is deleted
-    assert evaluate.main(common + ["tasks=[NoSuchTask-v1]"]) == 2
+    assert run("evaluate", common + ["tasks=[NoSuchTask-v1]"]) == 2
     assert "unknown task" in capsys.readouterr().err
-    assert evaluate.main(common + ["tasks=[StackCube-v1]"]) == 2
+    assert run("evaluate", common + ["tasks=[StackCube-v1]"]) == 2
     assert "was trained on" in capsys.readouterr().err
-    assert evaluate.main(common + [f"temperatures={tmp_path / 'none.json'}"]) == 2
+    assert run("evaluate", common + [f"temperatures={tmp_path / 'none.json'}"]) == 2
     assert "not found" in capsys.readouterr().err
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"\x00" * 10)
-    assert evaluate.main(common + [f"checkpoint={bad}"]) == 2
+    assert run("evaluate", common + [f"checkpoint={bad}"]) == 2
     assert "cannot read checkpoint" in capsys.readouterr().err
-    assert evaluate.main(common + ["episods=3"]) == 2
+    assert run("evaluate", common + ["episods=3"]) == 2
     assert "unknown config key" in capsys.readouterr().err
     assert len((out / "episodes.jsonl").read_text().splitlines()) == 10
 
 
 @pytest.mark.sim
 def test_evaluate_two_collector_workers(tiny_checkpoint, tmp_path):
-    evaluate = _recipe("evaluate")
     out = tmp_path / "ev2"
     args = [
         f"checkpoint={tiny_checkpoint}",
-        "selector=null",
+        "selector_file=null",
         f"tasks=[{TASK}]",
         "strategies=[greedy]",
         "episodes=3",
-        "max_keyframes=1",
-        "workers=2",
+        "collector.max_keyframes=1",
+        "collector.workers=2",
         "progress=false",
         f"out={out}",
     ]
-    assert evaluate.main(args) == 0
+    assert run("evaluate", args) == 0
     rows = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
     assert sorted(r["seed"] for r in rows) == [2_000_000, 2_000_001, 2_000_002]
 
 
 def test_selector_file_and_explicit_overrides(tiny_checkpoint, tmp_path):
-    evaluate = _recipe("evaluate")
     sel = tmp_path / "selector.json"
     sel.write_text(
         json.dumps({"chosen": {"tau": 2.0, "distance": "squared", "selection": "exact"}})
     )
-    base = [f"checkpoint={tiny_checkpoint}", f"selector={sel}", "strategies=[greedy]"]
-    cfg = evaluate.resolve(evaluate.load_config(None, base))
+    base = [f"checkpoint={tiny_checkpoint}", f"selector_file={sel}", "strategies=[greedy]"]
+
+    def resolved(overrides):
+        return resolve(load_config(EvaluateConfig, None, overrides))
+
+    cfg = resolved(base)
     assert (cfg["tau"], cfg["distance"]) == (2.0, "squared")
     assert cfg["tasks"] == [TASK, "PickCube-v1"]  # the checkpoint's tasks by default
-    cfg = evaluate.resolve(evaluate.load_config(None, base + ["tau=4"]))
-    assert (cfg["tau"], cfg["distance"]) == (4, "squared")  # the command line wins
-    with pytest.raises(evaluate.ConfigError, match="selector file"):
-        evaluate.resolve(evaluate.load_config(None, base[:1] + [f"selector={tmp_path / 'x'}"]))
-    with pytest.raises(evaluate.ConfigError, match="not key=value"):
-        evaluate.load_config(None, ["episodes"])
-    with pytest.raises(evaluate.ConfigError, match="unknown strategy"):
-        evaluate.resolve(evaluate.load_config(None, base[:2] + ["strategies=[boltzmann]"]))
+    cfg = resolved(base + ["selector.tau=4"])
+    assert (cfg["tau"], cfg["distance"]) == (4.0, "squared")  # the command line wins
+    with pytest.raises(ConfigError, match="selector file"):
+        resolved(base[:1] + [f"selector_file={tmp_path / 'x'}"])
+    with pytest.raises(ConfigError, match="not key=value"):
+        load_config(EvaluateConfig, None, ["episodes"])
+    with pytest.raises(ConfigError, match="unknown strategy"):
+        resolved(base[:2] + ["strategies=[boltzmann]"])

@@ -1,12 +1,11 @@
-"""Training: BC loss, SE(3) augmentation, batch preparation, and the train recipe (real demos).
+"""Training: BC loss, SE(3) augmentation, batch preparation, and the trainer (real demos).
 
 Two real PickCube-v1 expert episodes are recorded once for the module (as tests/test_demos.py
-does); the recipe runs a tiny actor (16^3 voxels) for a few steps on them.
+does); :func:`uatorchrl.trainer.train` runs a tiny actor (16^3 voxels) for a few steps on them.
 """
 
 from __future__ import annotations
 
-import importlib.util
 import math
 from pathlib import Path
 
@@ -14,9 +13,14 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from uatorchrl.checkpoint import CheckpointError
+from uatorchrl.cli import run
+from uatorchrl.config import TrainConfig, load_config
 from uatorchrl.data.augmentation import augment_keyframes, quat_multiply, se3_augment, yaw_matrix
+from uatorchrl.learning_curve import plot_learning_curve, read_scalars
 from uatorchrl.modules import VoxelActor, VoxelActorConfig, Voxelizer, encode_action
-from uatorchrl.training import bc_loss, head_metrics, prepare_batch
+from uatorchrl.trainer import train
+from uatorchrl.training import bc_loss, head_metrics, learning_rate, prepare_batch
 
 torch.set_num_threads(1)
 
@@ -27,23 +31,16 @@ TINY = dict(
     voxels=16, patch=4, feat_dim=8, n_latents=8, latent_dim=16, depth=1, heads=2, head_hidden=32
 )
 TINY_ARGS = [
-    "--voxels=16",
-    "--patch=4",
-    "--feat-dim=8",
-    "--n-latents=8",
-    "--latent-dim=16",
-    "--depth=1",
-    "--heads=2",
-    "--head-hidden=32",
-    "--lang-dim=16",
+    "model.voxels=16",
+    "model.patch=4",
+    "model.feat_dim=8",
+    "model.n_latents=8",
+    "model.latent_dim=16",
+    "model.depth=1",
+    "model.heads=2",
+    "model.head_hidden=32",
+    "model.lang_dim=16",
 ]
-
-
-def _recipe():
-    spec = importlib.util.spec_from_file_location("train_recipe", REPO / "recipes" / "train.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def _quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
@@ -266,33 +263,34 @@ def test_prepare_batch_on_real_keyframes(demo_root):
         prepare_batch(kb, Voxelizer(8), cfg)
 
 
-def _args(recipe, demo_root, out, *extra):
-    return recipe.build_parser().parse_args(
-        [
-            f"--demos={demo_root}",
-            f"--tasks={TASK}",
-            f"--split={SPLIT}",
-            f"--out={out}",
-            "--batch=2",
-            "--val-every=2",
-            "--checkpoint-every=2",
-            "--log-every=1",
-            "--no-progress",
-            "--device=cpu",
-            *TINY_ARGS,
-            *extra,
-        ]
-    )
+def _overrides(demo_root, out, *extra):
+    return [
+        f"demos={demo_root}",
+        f"tasks=[{TASK}]",
+        f"split={SPLIT}",
+        f"out={out}",
+        "batch=2",
+        "val_every=2",
+        "checkpoint_every=2",
+        "log_every=1",
+        "progress=false",
+        "device=cpu",
+        *TINY_ARGS,
+        *extra,
+    ]
+
+
+def _cfg(demo_root, out, *extra) -> TrainConfig:
+    return load_config(TrainConfig, None, _overrides(demo_root, out, *extra))
 
 
 def _csv_steps(path: Path) -> list[int]:
     return [int(line.split(",")[0]) for line in path.read_text().splitlines() if line]
 
 
-def test_train_recipe_runs_resumes_and_checks_checkpoints(demo_root, tmp_path):
-    recipe = _recipe()
+def test_train_runs_resumes_and_checks_checkpoints(demo_root, tmp_path):
     out = tmp_path / "run"
-    res = recipe.train(_args(recipe, demo_root, out, "--steps=3"))
+    res = train(_cfg(demo_root, out, "steps=3"))
     ckpt_path = out / "checkpoint.pt"
     assert res["step"] == 3 and ckpt_path.exists()
     ckpt = torch.load(ckpt_path, weights_only=False)
@@ -304,9 +302,9 @@ def test_train_recipe_runs_resumes_and_checks_checkpoints(demo_root, tmp_path):
     assert {"translation_acc", "translation_error_cm", "gripper_acc"} <= set(res["val"])
     assert math.isfinite(res["val"]["loss"])
 
-    with pytest.raises(FileExistsError, match="--resume"):
-        recipe.train(_args(recipe, demo_root, out, "--steps=5"))
-    res = recipe.train(_args(recipe, demo_root, out, "--steps=5", "--resume"))
+    with pytest.raises(CheckpointError, match="resume=true"):
+        train(_cfg(demo_root, out, "steps=5"))
+    res = train(_cfg(demo_root, out, "steps=5", "resume=true"))
     assert res["step"] == 5
     assert torch.load(ckpt_path, weights_only=False)["step"] == 5
     assert _csv_steps(loss_csv) == [1, 2, 3, 4, 5]
@@ -316,46 +314,39 @@ def test_train_recipe_runs_resumes_and_checks_checkpoints(demo_root, tmp_path):
     actor, info = load_actor(out / "policy.pt")
     assert info["metadata"]["steps"] == 5 and info["metadata"]["wall_seconds"] > 0
     assert actor.config.voxels == 16
-    assert recipe.plot_learning_curve(out).exists()
+    assert plot_learning_curve(out).exists()
 
     # resuming is exact: 3 + 2 steps == 5 steps straight
     straight = tmp_path / "straight"
-    recipe.train(_args(recipe, demo_root, straight, "--steps=5"))
+    train(_cfg(demo_root, straight, "steps=5"))
     a = torch.load(ckpt_path, weights_only=False)["model"]
     b = torch.load(straight / "checkpoint.pt", weights_only=False)["model"]
     for k in a:
         torch.testing.assert_close(a[k], b[k], msg=k)
 
     # a config mismatch names the file and the differing field
-    with pytest.raises(recipe.CheckpointError, match=r"config differs.*checkpoint\.pt.*voxels"):
-        recipe.train(_args(recipe, demo_root, out, "--steps=6", "--resume", "--voxels=32"))
-    assert recipe.main([str(a) for a in ["--resume", f"--out={out}", f"--demos={demo_root}"]]) == 2
+    with pytest.raises(CheckpointError, match=r"config differs.*checkpoint\.pt.*voxels"):
+        train(_cfg(demo_root, out, "steps=6", "resume=true", "model.voxels=32"))
+    # the command line reports it as one error line and status 2 (another checkpoint's tasks)
+    assert run("train", _overrides(demo_root, out, "resume=true", "tasks=[PushCube-v1]")) == 2
 
     # a corrupt file names the file
     bad = tmp_path / "bad"
     bad.mkdir()
     (bad / "checkpoint.pt").write_bytes(b"not a checkpoint")
-    with pytest.raises(
-        recipe.CheckpointError, match=r"cannot read checkpoint .*bad.*checkpoint\.pt"
-    ):
-        recipe.train(_args(recipe, demo_root, bad, "--steps=6", "--resume"))
+    with pytest.raises(CheckpointError, match=r"cannot read checkpoint .*bad.*checkpoint\.pt"):
+        train(_cfg(demo_root, bad, "steps=6", "resume=true"))
 
 
 def test_read_scalars_keeps_the_last_value_of_a_repeated_step(tmp_path):
-    recipe = _recipe()
     d = tmp_path / "logs" / "scalars" / "train"
     d.mkdir(parents=True)
     (d / "loss.csv").write_text("1,5.0\n2,4.0\n3,3.0\n2,4.5\n3,3.5\n4,2.0\n")
-    assert recipe.read_scalars(tmp_path)["train/loss"] == [(1, 5.0), (2, 4.5), (3, 3.5), (4, 2.0)]
+    assert read_scalars(tmp_path)["train/loss"] == [(1, 5.0), (2, 4.5), (3, 3.5), (4, 2.0)]
 
 
 def test_cosine_schedule_hand_values():
-    import argparse
-
-    recipe = _recipe()
-    a = argparse.Namespace(lr=2.0, lr_schedule="cosine", warmup=4, steps=104)
-    assert [recipe.learning_rate(s, a) for s in range(4)] == [0.5, 1.0, 1.5, 2.0]
-    assert recipe.learning_rate(54, a) == pytest.approx(1.0)  # half-way through the decay
-    assert recipe.learning_rate(104, a) == pytest.approx(0.0, abs=1e-12)
-    a.lr_schedule = "constant"
-    assert recipe.learning_rate(50, a) == 2.0
+    assert [learning_rate(s, 2.0, "cosine", 4, 104) for s in range(4)] == [0.5, 1.0, 1.5, 2.0]
+    assert learning_rate(54, 2.0, "cosine", 4, 104) == pytest.approx(1.0)  # half-way
+    assert learning_rate(104, 2.0, "cosine", 4, 104) == pytest.approx(0.0, abs=1e-12)
+    assert learning_rate(50, 2.0, "constant", 4, 104) == 2.0

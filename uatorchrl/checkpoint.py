@@ -2,7 +2,7 @@
 
 Two kinds of file hold an actor:
 
-* a *training* checkpoint (``recipes/train.py``'s ``checkpoint.pt``: model, optimizer, RNG
+* a *training* checkpoint (``uatorchrl train``'s ``<out>/checkpoint.pt``: model, optimizer, RNG
   states, logger state, ...), and
 * a *policy* checkpoint (:func:`export_policy`): the model weights in float32, the actor
   configuration, the instruction encoder's vocabulary, the tasks it was trained on and free-form
@@ -33,24 +33,57 @@ from typing import Any
 
 import torch
 
+from uatorchrl.errors import TaskNotInCheckpointError, UatorchrlError
 from uatorchrl.modules.actor import VoxelActor, VoxelActorConfig
 from uatorchrl.modules.instruction import WordEmbeddingEncoder
 
 __all__ = [
     "CheckpointError",
     "atomic_save",
+    "check_tasks",
     "encoder_state",
     "export_policy",
     "load_actor",
+    "load_training_checkpoint",
     "read_checkpoint",
 ]
 
 POLICY_FORMAT = 1
 """Version of the policy-checkpoint layout written by :func:`export_policy`."""
+TRAINING_FORMAT = 1
+"""Version of the training-checkpoint layout (:func:`load_training_checkpoint`)."""
+TRAINING_KEYS = ("format", "model", "optimizer", "step", "config", "encoder", "rng")
+"""What a training checkpoint holds at least (also: wall_seconds, tasks, held_out, args, logger)."""
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(UatorchrlError, RuntimeError):
     """A checkpoint that cannot be read, or that does not fit what it is loaded into."""
+
+
+def check_tasks(trained: list[str], tasks: list[str], path: str | os.PathLike) -> None:
+    """Refuse tasks a checkpoint was not trained on (the one check every command makes).
+
+    Args:
+        trained: the checkpoint's tasks (empty: unknown, nothing is refused).
+        tasks: the tasks asked for.
+        path: the checkpoint, named in the message.
+
+    Raises:
+        TaskNotInCheckpointError: some of ``tasks`` are not in ``trained``.
+
+    Examples:
+        >>> check_tasks(["PickCube-v1"], ["PickCube-v1"], "policy.pt")
+        >>> check_tasks(["PickCube-v1"], ["StackCube-v1"], "policy.pt")
+        Traceback (most recent call last):
+        ...
+        uatorchrl.errors.TaskNotInCheckpointError: the checkpoint policy.pt was trained on ['PickCube-v1'], not on ['StackCube-v1']; drop them from tasks=[...] or use a checkpoint trained on them
+    """
+    untrained = [t for t in tasks if trained and t not in trained]
+    if untrained:
+        raise TaskNotInCheckpointError(
+            f"the checkpoint {path} was trained on {list(trained)}, not on {untrained}; drop "
+            "them from tasks=[...] or use a checkpoint trained on them"
+        )
 
 
 def encoder_state(encoder: WordEmbeddingEncoder) -> dict[str, Any]:
@@ -121,7 +154,7 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(
-            f"no checkpoint at {path}; train one with recipes/train.py or use the shipped "
+            f"no checkpoint at {path}; train one with `uatorchrl train` or use the shipped "
             "checkpoints/policy.pt"
         )
     try:
@@ -151,7 +184,7 @@ def load_actor(
     """Rebuild the actor stored in a training or policy checkpoint, in eval mode.
 
     Args:
-        path: a ``checkpoint.pt`` from ``recipes/train.py`` or a file from :func:`export_policy`.
+        path: a ``checkpoint.pt`` from ``uatorchrl train`` or a file from :func:`export_policy`.
         device: where the actor goes.
 
     Returns:
@@ -185,3 +218,40 @@ def load_actor(
         "path": str(path),
     }
     return actor, info
+
+
+def load_training_checkpoint(
+    path: str | os.PathLike, config: VoxelActorConfig, tasks: list[str]
+) -> dict[str, Any]:
+    """Read a training checkpoint to resume, checking it fits this run.
+
+    Raises:
+        CheckpointError: the file is unreadable or not a training checkpoint, or its actor
+            config or tasks differ from this run's (the differing fields are named).
+    """
+    path = Path(path)
+    ckpt = read_checkpoint(path)
+    if any(k not in ckpt for k in TRAINING_KEYS):
+        raise CheckpointError(
+            f"{path} is not a training checkpoint (expected keys {list(TRAINING_KEYS)}, got "
+            f"{sorted(ckpt)}); resume from <out>/checkpoint.pt of a training run"
+        )
+    if ckpt["format"] != TRAINING_FORMAT:
+        raise CheckpointError(
+            f"{path} has training-checkpoint format {ckpt['format']}, this uatorchrl reads "
+            f"{TRAINING_FORMAT}; start a new run (another out=)"
+        )
+    now = dataclasses.asdict(config)
+    diff = {k: (ckpt["config"].get(k), v) for k, v in now.items() if ckpt["config"].get(k) != v}
+    if diff:
+        text = ", ".join(f"{k}: checkpoint {a!r}, now {b!r}" for k, (a, b) in diff.items())
+        raise CheckpointError(
+            f"config differs from the checkpoint's ({path}): {text}; resume with the same "
+            "model.* settings or use another out="
+        )
+    if sorted(ckpt.get("tasks", tasks)) != sorted(tasks):
+        raise CheckpointError(
+            f"tasks differ from the checkpoint's ({path}): checkpoint {ckpt.get('tasks')}, now "
+            f"{tasks}; resume with the same tasks or use another out="
+        )
+    return ckpt

@@ -1,7 +1,7 @@
 """Behaviour-cloning loss, metrics and batch preparation for the voxel actor (PerAct's recipe).
 
 * :func:`bc_loss`: the sum of the four heads' cross-entropies (rotation: the sum over its three
-  euler axes), as PerAct (field facts §3).
+  euler axes), as PerAct's released training code does.
 * :func:`head_metrics`: per-head top-1 accuracy and the translation error in cm (distance
   between the predicted and the target voxel centres).
 * :func:`prepare_batch`: demo keyframes -> (actor input, labels): optional SE(3) augmentation
@@ -21,6 +21,7 @@ Examples:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator, Mapping
 from typing import Any
 
@@ -32,7 +33,15 @@ from uatorchrl.data.augmentation import BOUNDS_KEY, VALID_KEY, XYZ_KEY, se3_augm
 from uatorchrl.heads import HEADS, LOGITS_KEY, flatten_head, unflatten_translation_index
 from uatorchrl.modules.decoder import encode_action
 
-__all__ = ["bc_loss", "head_metrics", "instructions_of", "labelled_batches", "prepare_batch"]
+__all__ = [
+    "bc_loss",
+    "head_metrics",
+    "instructions_of",
+    "labelled_batches",
+    "learning_rate",
+    "prepare_batch",
+    "split_episodes",
+]
 
 PROPRIO_KEY = ("observation", "proprio")
 RGB_KEY = ("observation", "point_cloud", "rgb")
@@ -229,28 +238,50 @@ def labelled_batches(
         yield td
 
 
-def calibration_set(actor, root, task: str, split: str, episodes: int, batch: int = 8):
-    """The actor's cached logits on the first ``episodes`` demos of ``task``/``split``.
+def learning_rate(step: int, lr: float, schedule: str, warmup: int, steps: int) -> float:
+    """The learning rate of optimisation step ``step + 1`` (0-based ``step`` done so far).
 
-    Returns:
-        ``(keyframes, seeds, cache)``: the keyframes used, their episode seeds and a
-        :class:`~uatorchrl.calibration.temperature_fit.LogitCache` of the four heads.
+    ``"constant"``: ``lr``. ``"cosine"``: a linear warm-up over ``warmup`` steps, then a cosine
+    decay to 0 at ``steps``. Stateless (a function of the step), so a resumed run continues the
+    same schedule.
 
-    Raises:
-        FileNotFoundError: no such demos (the message names the command that makes them).
+    Examples:
+        >>> learning_rate(0, 1.0, "cosine", 10, 110), learning_rate(9, 1.0, "cosine", 10, 110)
+        (0.1, 1.0)
+        >>> round(learning_rate(60, 1.0, "cosine", 10, 110), 3)
+        0.5
     """
-    from uatorchrl.calibration.temperature_fit import collect_logits  # noqa: PLC0415
-    from uatorchrl.data.demos import first_episodes, load_demos  # noqa: PLC0415
-    from uatorchrl.modules.voxelizer import Voxelizer  # noqa: PLC0415
+    if schedule == "constant":
+        return lr
+    if schedule != "cosine":
+        raise ValueError(f"unknown lr_schedule {schedule!r}: use constant or cosine")
+    if step < warmup:
+        return lr * (step + 1) / warmup
+    span = max(steps - warmup, 1)
+    t = min(max(step - warmup, 0) / span, 1.0)
+    return lr * 0.5 * (1.0 + math.cos(math.pi * t))
 
-    try:
-        kf = load_demos(root, task, split)
-    except FileNotFoundError as exc:
-        raise FileNotFoundError(
-            f"{exc}; generate them with: python recipes/generate_demos.py --tasks {task} "
-            f"--split {split} --episodes {episodes} --out {root}"
-        ) from exc
-    kf, seeds = first_episodes(kf, episodes)
-    cfg = actor.config
-    batches = labelled_batches(kf, Voxelizer(cfg.voxels), cfg, batch)
-    return kf, seeds, collect_logits(actor, batches, HEADS)
+
+def split_episodes(
+    seeds_per_task: dict[str, list[int]], fraction: float, seed: int
+) -> dict[str, list[int]]:
+    """Held-out episode seeds per task: ``round(fraction * n)`` episodes, at least one where
+    ``fraction > 0`` and the task has two or more episodes, never all of them.
+
+    Examples:
+        >>> held = split_episodes({"A": [1, 2, 3, 4, 5]}, 0.2, seed=0)
+        >>> len(held["A"])
+        1
+    """
+    g = torch.Generator().manual_seed(seed)
+    out = {}
+    for task, seeds in sorted(seeds_per_task.items()):
+        seeds = sorted(seeds)
+        n = len(seeds)
+        k = int(round(fraction * n))
+        if fraction > 0 and n >= 2:
+            k = max(k, 1)
+        k = min(k, n - 1) if n else 0
+        perm = torch.randperm(n, generator=g).tolist()
+        out[task] = sorted(seeds[i] for i in perm[:k])
+    return out

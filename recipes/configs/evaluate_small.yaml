@@ -1,10 +1,9 @@
 # `make evaluate`: a small end-to-end run of the shipped checkpoint (a few minutes on 2 cores):
-# 2 tasks x 5 held-out test seeds x 3 strategies, 2 collector workers. Keys as in evaluate.yaml.
-checkpoint: checkpoints/policy.pt
-selector: checkpoints/calibration/selector.json
+# 2 tasks x 5 held-out test seeds x 3 strategies, 2 collector workers. Keys: `uatorchrl evaluate --help`.
+selector_file: checkpoints/calibration/selector.json
 tasks: [PickCube-v1, PushCube-v1]
-strategies: [greedy, ua-uncalibrated, ua-calibrated]
 episodes: 5
-workers: 2
-max_keyframes: 10
+collector:
+  workers: 2
+  max_keyframes: 10
 out: outputs/evaluate_small

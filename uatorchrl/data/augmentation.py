@@ -6,7 +6,7 @@ of ``yaw_step_deg`` within ``±max_yaw_deg``) and a random translation (uniform,
 xyz and to the target action: its position is moved like a point, its quaternion is rotated by
 the same yaw (``q' = q_yaw * q``, world frame). A draw that moves the target position out of
 the scene bounds is re-drawn, up to ``max_tries`` times; a keyframe without an in-bounds draw
-is returned unchanged (field facts §3). Labels are re-discretised afterwards by
+is returned unchanged (as PerAct's augmentation does after its retries). Labels are re-discretised afterwards by
 :func:`~uatorchrl.modules.decoder.encode_action`.
 
 Action layout: ``[x, y, z, qw, qx, qy, qz, gripper_open, ignore_collisions]``.

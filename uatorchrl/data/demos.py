@@ -50,8 +50,9 @@ from typing import Any
 import torch
 from tensordict import LazyStackedTensorDict, TensorDict, TensorDictBase
 
-from uatorchrl.data.recorder import ExpertEpisode, record_expert_episode
+from uatorchrl.data.recorder import ExpertEpisode, record_expert_episode, replay_episode
 from uatorchrl.data.splits import SPLIT_SEED_BASE, check_split, split_seeds
+from uatorchrl.errors import UatorchrlError
 
 FORMAT_VERSION = 1
 """Version of the on-disk layout; :func:`load_episodes` refuses other versions."""
@@ -67,13 +68,16 @@ _TMP_DIR = re.compile(r"^\.tmp-(\d{8})-(\d+)$")
 
 def generate_command(root: str | os.PathLike, task: str, split: str) -> str:
     """The shell command that generates (or resumes) the demonstrations of ``task``/``split``."""
-    return (
-        f"python recipes/generate_demos.py --tasks {task} --split {split} --out {root} --episodes N"
-    )
+    return f"uatorchrl demos tasks=[{task}] split={split} out={root} episodes=N"
 
 
-class DemoGenerationError(RuntimeError):
+class DemoGenerationError(UatorchrlError, RuntimeError):
     """Fewer successful expert episodes than asked for within the attempt limit."""
+
+
+class DemosNotFoundError(UatorchrlError, FileNotFoundError):
+    """No demonstrations where they were looked for (the message names the command that makes
+    them)."""
 
 
 # ---------------------------------------------------------------------- helpers
@@ -212,7 +216,7 @@ def load_manifest(root: str | os.PathLike) -> dict[str, Any]:
     """
     path = Path(root) / MANIFEST
     if not path.is_file():
-        raise FileNotFoundError(
+        raise DemosNotFoundError(
             f"no demonstrations at {Path(root)}: {path} does not exist; generate them with "
             f"`{generate_command(root, '<task>', '<split>')}`"
         )
@@ -255,6 +259,11 @@ def _summarise(entry: dict[str, Any]) -> None:
     entry["summary"] = {
         "kept": n_kept,
         "skipped": len(entry["skipped"]),
+        # seeds drawn so far: how many the task needed for its kept episodes
+        "seeds_tried": n_kept + len(entry["skipped"]),
+        "replay_failed": sum(
+            1 for e in skipped if str(e.get("reason", "")).startswith("replay failed")
+        ),
         "keyframes_per_episode": (sum(e["keyframes"] for e in kept) / n_kept if n_kept else None),
         "seconds_per_attempt": sum(record) / len(record) if record else None,
         "seconds_per_kept_episode": (sum(record) / len(kept_record) if kept_record else None),
@@ -434,8 +443,16 @@ class DemoWriter:
             entry["env_kwargs"] = _jsonable(self.env_kwargs)
 
     # ------------------------------------------------------------------ episodes
-    def write_episode(self, episode: ExpertEpisode, record_s: float | None = None) -> Path:
+    def write_episode(
+        self,
+        episode: ExpertEpisode,
+        record_s: float | None = None,
+        replay_s: float | None = None,
+    ) -> Path:
         """Write a successful episode atomically and list it in the manifest; returns its path.
+
+        ``replay_s`` is the time of the replay that verified the episode (``None``: the episode
+        was not replayed).
 
         ``episode_seed`` and ``keyframe`` of each keyframe are set from the episode (``[K, 1]``).
 
@@ -480,6 +497,8 @@ class DemoWriter:
             "seed": seed,
             "keyframes": k,
             "record_s": record_s,
+            "replay_s": replay_s,
+            "replayed": replay_s is not None,
             "planner_failures": int(episode.planner_failures),
             "instruction": instruction,
             "versions": package_versions(),
@@ -504,6 +523,8 @@ class DemoWriter:
                 for key in (
                     "keyframes",
                     "record_s",
+                    "replay_s",
+                    "replayed",
                     "write_s",
                     "planner_failures",
                     "instruction",
@@ -592,6 +613,7 @@ def generate_demos(
     start: int = 0,
     max_attempts: int | None = None,
     allow_version_mismatch: bool = False,
+    verify_replay: bool = True,
     progress: bool = True,
 ) -> DemoSummary:
     """Record ``episodes`` successful expert episodes of ``task`` into ``root/<task>/<split>/``.
@@ -615,6 +637,10 @@ def generate_demos(
         max_attempts: seeds examined from ``start`` before giving up (default
             :func:`default_max_attempts`).
         allow_version_mismatch: add episodes to a split recorded with other package versions.
+        verify_replay: keep an expert success only if its keyframe actions, replayed through
+            the keyframe env from the same seed, also succeed (the policy acts through that env;
+            on PegInsertionSide-v1 and PlugCharger-v1 about 1 in 4 expert successes does not
+            replay). Failed replays are listed as skipped with the reason ``"replay failed"``.
         progress: show a tqdm progress bar.
 
     Returns:
@@ -670,16 +696,30 @@ def generate_demos(
                 raise RuntimeError(f"recording {task} seed {seed} raised: {err!r}") from err
             dt = time.perf_counter() - t0
             record_seconds.append(dt)
-            if episode.success and episode.keyframes:
-                writer.write_episode(episode, record_s=dt)
+            replay_s, replayed_ok = None, True
+            if verify_replay and episode.success and episode.keyframes:
+                t1 = time.perf_counter()
+                actions = torch.stack([k["action"] for k in episode.keyframes])
+                try:
+                    rollout = replay_episode(env, seed, actions)
+                except Exception as err:
+                    raise RuntimeError(f"replaying {task} seed {seed} raised: {err!r}") from err
+                replay_s = time.perf_counter() - t1
+                replayed_ok = bool(rollout[-1]["next", "success"])
+            if episode.success and episode.keyframes and replayed_ok:
+                writer.write_episode(episode, record_s=dt, replay_s=replay_s)
                 kept.append(seed)
                 recorded.append(seed)
                 keyframes.append(len(episode.keyframes))
                 bar.update(1)
             else:
-                reason = (
-                    "expert failed" if episode.keyframes else "expert produced no keyframes"
-                ) + f" ({episode.planner_failures} planner failures)"
+                if episode.success and episode.keyframes:
+                    reason = "replay failed"
+                else:
+                    reason = (
+                        "expert failed" if episode.keyframes else "expert produced no keyframes"
+                    )
+                reason += f" ({episode.planner_failures} planner failures)"
                 writer.skip_episode(seed, reason, record_s=dt)
                 skipped.append(seed)
             bar.set_postfix(attempted=attempted, skipped=len(skipped))
@@ -743,7 +783,7 @@ def load_episodes(
     split_dir = root / task / split
     hint = f"generate them with `{generate_command(root, task, split)}`"
     if not (root / MANIFEST).is_file():
-        raise FileNotFoundError(
+        raise DemosNotFoundError(
             f"no demonstrations at {root} ({root / MANIFEST} does not exist; wanted {split_dir}): "
             + hint
         )
@@ -751,16 +791,16 @@ def load_episodes(
     entry = manifest["tasks"].get(task, {}).get("splits", {}).get(split)
     seeds = _episode_seeds(split_dir)
     if not seeds:
-        raise FileNotFoundError(f"no {task} {split} demonstrations in {split_dir}: {hint}")
+        raise DemosNotFoundError(f"no {task} {split} demonstrations in {split_dir}: {hint}")
     if entry is None:
-        raise FileNotFoundError(
+        raise DemosNotFoundError(
             f"{root / MANIFEST} does not list {task}/{split} though {split_dir} exists: re-run "
             f"`{generate_command(root, task, split)}` to repair the manifest"
         )
     listed = {int(s) for s in entry["kept"]}
     missing = sorted(listed - set(seeds))
     if missing:
-        raise FileNotFoundError(
+        raise DemosNotFoundError(
             f"{root / MANIFEST} lists {task}/{split} episodes missing from {split_dir}: seeds "
             f"{missing[:10]}{'...' if len(missing) > 10 else ''}; re-run "
             f"`{generate_command(root, task, split)}` to record them again"

@@ -347,7 +347,8 @@ class ManiSkillKeyframeEnv(EnvBase):
         self._episode_seed = seed
         with self._rendering():
             # Rebuilding the scene at every reset makes a seed reproduce its episode exactly:
-            # some tasks drift on repeated resets otherwise (field facts §4).
+            # some tasks drift on repeated resets otherwise (ManiSkill 3.0.1: seeded resets of
+            # a reused scene are not always identical).
             self._env.reset(seed=seed, options=dict(reconfigure=True))
         self._show_markers()
         # The scene (and its segmentation ids) is rebuilt at every reset: look them up once here.
@@ -470,6 +471,7 @@ class ManiSkillKeyframeEnv(EnvBase):
 def make_keyframe_env(task: str, **kwargs) -> ManiSkillKeyframeEnv:
     """Picklable factory for ``ParallelEnv`` / multi-process collectors:
     ``functools.partial(make_keyframe_env, "PickCube-v1")``. Sets torch to one thread first:
-    torch's threads compete with the software renderer on small machines (field facts §4)."""
+    torch's threads compete with the software renderer on small machines (measured on 2 cores:
+    the renderer's point clouds slow down several-fold beside 2 busy torch threads)."""
     torch.set_num_threads(1)
     return ManiSkillKeyframeEnv(task, **kwargs)

@@ -1,6 +1,6 @@
 """A PerAct-style PerceiverIO voxel actor as a TensorDict module.
 
-:class:`VoxelActor` follows PerAct (field facts §3), smaller by default: a 1x1x1 conv lifts the
+:class:`VoxelActor` follows PerAct (Shridhar et al. 2022; github peract/peract), smaller by default: a 1x1x1 conv lifts the
 10 voxel channels to ``C``; a patchify ``Conv3d(kernel=stride=patch)`` gives ``(V/patch)^3``
 tokens; the proprio vector is projected to ``C``, tiled and concatenated per token (token width
 ``2C``); a learned 3-D positional embedding is added; the instruction tokens are projected to
@@ -64,15 +64,15 @@ class VoxelActorConfig:
 
     * ``"cpu"`` (default): ``V = 48``, patch 4 (``12^3 = 1728`` tokens), ``C = 32`` (token
       width 64), 256 x 128 latents, depth 4, 4 heads, ``decoder="conv"``; 1.27 M parameters.
-      On CPU the full-resolution 3x3x3 convs of the decoder dominate a training step (field
-      facts §7): ``"linear"`` (1.09 M) steps ~2.4x faster, but measured side by side on the
+      On CPU the full-resolution 3x3x3 convs of the decoder dominate a training step
+      (``python benchmarks/actor.py``): ``"linear"`` (1.09 M) steps ~2.4x faster, but measured side by side on the
       six-task demos (2-core CPU, 1 thread each, bf16, batch 8) ``"conv"`` had the lower
       held-out translation error and loss at equal wall time (11.4 cm / 12.8 at step 150 vs
       ``"linear"`` 14.7 cm / 15.3 at step 300), so it is the default.
     * ``"peract"``: PerAct's sizes: ``V = 100``, patch 5 (``20^3`` tokens), ``C = 64``,
       2048 x 512 latents, depth 6, 8 heads, ``decoder="conv"``, a 77-token 512-wide default
-      encoder (CLIP's shape); 26.2 M parameters. A GPU model (field facts §7: ~71 s per
-      batch-8 step on this CPU).
+      encoder (CLIP's shape); 26.2 M parameters. A GPU model (a batch-8 training step
+      of a model this size took ~71 s on a 2-core x86_64 CPU VM).
 
     Args:
         voxels: grid size ``V`` per axis; must be a multiple of ``patch``.

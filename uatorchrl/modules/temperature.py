@@ -5,7 +5,8 @@ The paper calibrates a pre-trained, task-conditioned policy for each target task
 and the deployed probabilities are ``softmax(logits / T)``. :class:`TemperatureScaler` holds one
 temperature per task (shared by all heads, as in the paper, or one per head) and divides each
 head's *raw* logits by the temperature of the task named in ``tensordict["task"]`` -- once:
-the authors' code softmaxes, divides and softmaxes again (field facts §2), which flattens a
+the authors' released code (BobWu1998/uncertainty_quant_peract) softmaxes, divides and
+softmaxes again, which flattens a
 10^6-way distribution to near uniform.
 
 Examples:

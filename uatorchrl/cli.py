@@ -1,0 +1,248 @@
+"""The ``uatorchrl`` command line: the recipes as subcommands, one config system, one error style.
+
+Usage::
+
+    uatorchrl demos    tasks=[PickCube-v1] split=calib episodes=25
+    uatorchrl train    tasks=[all] steps=6000 bf16=true out=runs/ten
+    uatorchrl calibrate checkpoint=runs/ten/policy.pt
+    uatorchrl sweep    checkpoint=runs/ten/policy.pt
+    uatorchrl evaluate --config recipes/configs/evaluate_small.yaml episodes=10
+    uatorchrl evaluate --help          # every key, its type, default and meaning
+
+Each subcommand reads its :mod:`uatorchrl.config` schema, the YAML file given with
+``--config`` (default: ``recipes/configs/<command>.yaml`` of a source checkout, if there is one)
+and ``key=value`` overrides, runs the library and prints what it did. A
+:class:`~uatorchrl.errors.UatorchrlError` (bad config, missing file, task not in the checkpoint,
+...) prints one line, ``error: <problem and fix>``, and exits with status 2; an interrupted run
+exits with 130 and resumes when run again.
+
+Examples:
+    >>> main(["evaluate", "episods=3"])  # doctest: +SKIP
+    error: unknown config key 'episods' (from the command line); the keys are: ...
+    2
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from uatorchrl.config import (
+    CONFIG_DIR,
+    CalibrateConfig,
+    DemosConfig,
+    EvaluateConfig,
+    ExportTrajectoriesConfig,
+    ImportTrajectoriesConfig,
+    SweepConfig,
+    TrainConfig,
+    config_help,
+    load_config,
+)
+from uatorchrl.errors import UatorchrlError
+
+__all__ = ["COMMANDS", "Command", "main", "parse", "report_errors", "run"]
+
+
+# ---------------------------------------------------------------------- the commands
+def run_demos(cfg: DemosConfig) -> None:
+    """Record (or resume) expert demonstrations; one summary line per task."""
+    import torch
+
+    from uatorchrl.data.demos import generate_demos
+    from uatorchrl.envs.tasks import task_names
+
+    torch.set_num_threads(1)  # torch's threads compete with the software renderer
+    known = list(task_names())
+    tasks = known if list(cfg.tasks) == ["all"] else list(cfg.tasks)
+    unknown = [t for t in tasks if t not in known]
+    if unknown:
+        raise UatorchrlError(f"unknown task(s) {unknown}; the tasks are {known} (or tasks=[all])")
+    for task in tasks:
+        summary = generate_demos(
+            cfg.out,
+            task,
+            cfg.split,
+            cfg.episodes,
+            start=cfg.seed_start,
+            max_attempts=cfg.max_attempts,
+            allow_version_mismatch=cfg.allow_version_mismatch,
+            verify_replay=cfg.verify_replay,
+            progress=cfg.progress,
+        )
+        print(summary, flush=True)
+
+
+def run_train(cfg: TrainConfig) -> None:
+    """Train (or resume); prints the final step, validation metrics and the learning curve."""
+    from uatorchrl.learning_curve import plot_learning_curve
+    from uatorchrl.trainer import train
+
+    result = train(cfg)
+    print(f"step {result['step']}; policy {result['policy']}; val {result['val']}")
+    for path in result["snapshots"]:
+        print(f"snapshot {path}")
+    print(f"learning curve: {plot_learning_curve(cfg.out)}")
+
+
+def run_calibrate(cfg: CalibrateConfig) -> None:
+    """Fit and report temperatures."""
+    from uatorchrl.calibration.calibrate import calibrate
+
+    result = calibrate(cfg)
+    print(f"temperatures: {result['temperatures']}; tables: {result['out']}/calibration.md")
+
+
+def run_sweep(cfg: SweepConfig) -> None:
+    """Cross-validated selector sweep (prints the choice)."""
+    from uatorchrl.calibration.sweep import sweep
+
+    sweep(cfg)
+
+
+def run_evaluate(cfg: EvaluateConfig) -> None:
+    """Evaluate (or resume) and print the results table."""
+    from uatorchrl.evaluation.evaluate import evaluate
+
+    result = evaluate(cfg)
+    print(Path(result["config"]["out"], "results.md").read_text())
+
+
+def run_import_trajectories(cfg: ImportTrajectoriesConfig) -> None:
+    """Import ManiSkill trajectories (faithful episodes only) into a demo split."""
+    import torch
+
+    from uatorchrl.data.maniskill_trajectory import import_trajectories
+
+    torch.set_num_threads(1)
+    summary = import_trajectories(
+        cfg.traj_path,
+        cfg.out,
+        cfg.split,
+        task=cfg.task,
+        max_episodes=cfg.max_episodes,
+        check_split_seeds=cfg.check_split_seeds,
+        progress=cfg.progress,
+    )
+    print(summary)
+
+
+def run_export_trajectories(cfg: ExportTrajectoriesConfig) -> None:
+    """Export a demo split as a ManiSkill trajectory file."""
+    import torch
+
+    from uatorchrl.data.maniskill_trajectory import export_trajectories
+
+    torch.set_num_threads(1)
+    s = export_trajectories(cfg.demos, cfg.task, cfg.split, cfg.out, progress=cfg.progress)
+    print(
+        f"{s.path} (+ {s.json_path.name}): {len(s.exported)} episodes, "
+        f"{len(s.skipped)} left out {s.skipped or ''}; replay it with `python -m "
+        f"mani_skill.trajectory.replay_trajectory --traj-path {s.path}`"
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class Command:
+    """A subcommand: its config schema, what it runs and a one-line description."""
+
+    schema: type
+    run: Callable[[Any], None]
+    description: str
+
+
+COMMANDS: dict[str, Command] = {
+    "demos": Command(DemosConfig, run_demos, "record expert keyframe demonstrations"),
+    "train": Command(TrainConfig, run_train, "behaviour-clone the voxel actor"),
+    "calibrate": Command(CalibrateConfig, run_calibrate, "fit per-task temperatures"),
+    "sweep": Command(SweepConfig, run_sweep, "choose the selector by cross-validation"),
+    "evaluate": Command(EvaluateConfig, run_evaluate, "evaluate deployment strategies"),
+    "import-trajectories": Command(
+        ImportTrajectoriesConfig, run_import_trajectories, "ManiSkill .h5 demos -> keyframe demos"
+    ),
+    "export-trajectories": Command(
+        ExportTrajectoriesConfig, run_export_trajectories, "keyframe demos -> ManiSkill .h5"
+    ),
+}
+"""The subcommands, by name (each has ``recipes/<name>.py`` and ``recipes/configs/<name>.yaml``)."""
+
+
+# ---------------------------------------------------------------------- parsing
+def default_config_file(name: str) -> Path | None:
+    """``recipes/configs/<name>.yaml`` of the source checkout, if it exists."""
+    path = CONFIG_DIR / f"{name}.yaml"
+    return path if path.is_file() else None
+
+
+def _parser(name: str) -> argparse.ArgumentParser:
+    cmd = COMMANDS[name]
+    default = default_config_file(name)
+    p = argparse.ArgumentParser(
+        prog=f"uatorchrl {name}",
+        description=f"{cmd.description}. Config keys (set with key=value; nested keys with dots):"
+        f"\n{config_help(cmd.schema)}",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--config",
+        default=str(default) if default else None,
+        help=f"YAML config file (default: {default or 'none, the schema defaults'})",
+    )
+    p.add_argument("overrides", nargs="*", help="key=value overrides, e.g. episodes=10")
+    return p
+
+
+def parse(name: str, argv: Sequence[str] | None = None):
+    """The config of subcommand ``name`` from ``[--config FILE] key=value ...``.
+
+    Raises:
+        ConfigError: unknown key, bad value, missing file.
+    """
+    args = _parser(name).parse_args(list(argv) if argv is not None else None)
+    return load_config(COMMANDS[name].schema, args.config, args.overrides)
+
+
+def report_errors(fn: Callable[..., int]) -> Callable[..., int]:
+    """Wrap a command's ``main``: a :class:`UatorchrlError` prints ``error: <message>`` (one
+    line naming the problem and the fix) and returns 2; Ctrl-C returns 130."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> int:
+        try:
+            return fn(*args, **kwargs)
+        except UatorchrlError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            print("interrupted: run the same command again to resume", file=sys.stderr)
+            return 130
+
+    return wrapper
+
+
+@report_errors
+def run(name: str, argv: Sequence[str] | None = None) -> int:
+    """Parse and run subcommand ``name``; the exit status (0, 2 on an error, 130 interrupted)."""
+    COMMANDS[name].run(parse(name, argv))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``uatorchrl <command> [--config FILE] [key=value ...]``."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    names = ", ".join(COMMANDS)
+    if not argv or argv[0] in ("-h", "--help"):
+        lines = [f"  {n:<12} {c.description}" for n, c in COMMANDS.items()]
+        print("usage: uatorchrl <command> [--config FILE] [key=value ...]\n\ncommands:")
+        print("\n".join(lines))
+        print("\n`uatorchrl <command> --help` lists the command's config keys.")
+        return 0 if argv else 2
+    if argv[0] not in COMMANDS:
+        print(f"error: unknown command {argv[0]!r}; the commands are {names}", file=sys.stderr)
+        return 2
+    return run(argv[0], argv[1:])

@@ -1,0 +1,383 @@
+"""Typed configuration of every recipe and command: one schema each, one place for each default.
+
+Each command (``uatorchrl <command>``, ``recipes/<command>.py``) reads an OmegaConf *structured
+config*: a dataclass below gives the keys, their types and defaults; a YAML file (the command's
+``recipes/configs/<command>.yaml``, or ``--config FILE``) and ``key=value`` overrides are merged
+on top, in that order. Nested keys merge (``collector.workers=2`` changes one field), values are
+parsed as YAML (``tasks=[PickCube-v1,PushCube-v1]``, ``tau=null``), and an unknown key or a value
+of the wrong type is a :class:`~uatorchrl.errors.ConfigError` that names the key and the keys
+that exist. These are TorchRL's recipes' configs (hydra's override syntax), usable with
+``hydra`` too: ``ConfigStore.instance().store(name="evaluate", node=EvaluateConfig)``.
+
+Examples:
+    >>> cfg = load_config(EvaluateConfig, overrides=["episodes=3", "selector.tau=2"])
+    >>> cfg.episodes, cfg.selector.tau, cfg.selector.method
+    (3, 2.0, 'exact')
+    >>> load_config(EvaluateConfig, overrides=["episods=3"])
+    Traceback (most recent call last):
+    ...
+    uatorchrl.errors.ConfigError: unknown config key 'episods' (from the command line); the keys are: ...
+"""
+
+# No `from __future__ import annotations`: OmegaConf reads the field types at run time.
+
+import dataclasses
+import os
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from uatorchrl.errors import ConfigError
+
+__all__ = [
+    "CONFIG_DIR",
+    "DEFAULT_CHECKPOINT",
+    "DEFAULT_DEMOS",
+    "CalibrateConfig",
+    "CollectorConfig",
+    "DemosConfig",
+    "EvaluateConfig",
+    "ExportTrajectoriesConfig",
+    "ImportTrajectoriesConfig",
+    "ModelConfig",
+    "SelectorConfig",
+    "SweepConfig",
+    "TrainConfig",
+    "config_help",
+    "load_config",
+]
+
+DEFAULT_CHECKPOINT = "checkpoints/policy.pt"
+"""The shipped policy checkpoint (relative to the repository root)."""
+DEFAULT_DEMOS = "data/demos"
+"""Where ``uatorchrl demos`` writes expert demonstrations and the others read them."""
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "recipes" / "configs"
+"""The recipes' YAML files (in a source checkout)."""
+
+
+def _help(text: str, default: Any = MISSING, factory: Any = None) -> Any:
+    """A dataclass field with a help text (shown by ``uatorchrl <command> --help``)."""
+    if factory is not None:
+        return field(default_factory=factory, metadata={"help": text})
+    return field(default=default, metadata={"help": text})
+
+
+# ---------------------------------------------------------------------- shared groups
+@dataclass
+class SelectorConfig:
+    """How the uncertainty-aware strategies choose the translation voxel."""
+
+    method: str = _help("exact: Algorithm 1 over the whole grid; sparse: Algorithm 2", "exact")
+    tau: float = _help("neighbourhood radius in voxels (5.0: the authors' released setting)", 5.0)
+    distance: str = _help("euclidean: |a - a'| < tau; squared: |a - a'|^2 < tau", "euclidean")
+    search_size: float | None = _help("Algorithm 2's search box side D (voxels)", None)
+
+
+@dataclass
+class CollectorConfig:
+    """How episodes are run: TorchRL collectors, locally or on a Ray cluster."""
+
+    workers: int = _help("1: torchrl Collector; more: MultiSyncCollector (one env each)", 1)
+    backend: str = _help("local, or ray (torchrl's Ray collector; pip install -e .[ray])", "local")
+    ray_address: str | None = _help(
+        "a running Ray cluster (e.g. ray://head:10001 or head:6379); null: a local one", None
+    )
+    max_keyframes: int | None = _help(
+        "keyframes after which an episode is cut (the collector's max_frames_per_traj)", None
+    )
+
+
+@dataclass
+class ModelConfig:
+    """The voxel actor: a named configuration, optionally with fields changed (null: keep)."""
+
+    name: str = _help("cpu (48^3, conv decoder) or peract (100^3, PerAct's sizes)", "cpu")
+    voxels: int | None = _help("voxels per grid side", None)
+    patch: int | None = _help("patch side of the 3D patchify conv", None)
+    feat_dim: int | None = _help("voxel feature channels", None)
+    n_latents: int | None = _help("PerceiverIO latents", None)
+    latent_dim: int | None = _help("latent width", None)
+    depth: int | None = _help("self-attention layers", None)
+    heads: int | None = _help("attention heads", None)
+    head_hidden: int | None = _help("hidden width of the rotation/gripper/collision MLP", None)
+    lang_dim: int | None = _help("instruction embedding width", None)
+    decoder: str | None = _help("conv (PerAct's) or linear (pixel-shuffle, faster)", None)
+
+    def overrides(self) -> dict[str, Any]:
+        """The fields set here, as ``VoxelActorConfig.named(name, **overrides)`` takes them."""
+        return {
+            f.name: getattr(self, f.name)
+            for f in dataclasses.fields(self)
+            if f.name != "name" and getattr(self, f.name) is not None
+        }
+
+
+# ---------------------------------------------------------------------- commands
+@dataclass
+class DemosConfig:
+    """``uatorchrl demos``: record expert keyframe demonstrations (resumable)."""
+
+    tasks: list[str] = _help('task names, or ["all"]', factory=lambda: ["all"])
+    split: str = _help("train, calib or test (disjoint seed ranges)", "train")
+    episodes: int = _help("successful episodes per task", 25)
+    out: str = _help("demo root directory", DEFAULT_DEMOS)
+    seed_start: int = _help("first seed offset inside the split", 0)
+    max_attempts: int | None = _help("seeds tried per task at most (null: 4 * episodes + 10)", None)
+    verify_replay: bool = _help(
+        "keep an expert success only if its keyframes replay successfully", True
+    )
+    allow_version_mismatch: bool = _help(
+        "add episodes to a split recorded with other package versions", False
+    )
+    progress: bool = _help("progress bars", True)
+
+
+@dataclass
+class ImportTrajectoriesConfig:
+    """``uatorchrl import-trajectories``: ManiSkill .h5 demos -> faithful keyframe demos."""
+
+    traj_path: str = _help("the ManiSkill .h5 file (its .json beside it)", MISSING)
+    out: str = _help("demo root directory to add the episodes to", DEFAULT_DEMOS)
+    split: str = _help("split to import into (its seed range must hold the file's seeds)", "train")
+    task: str | None = _help("null: the file's env id", None)
+    max_episodes: int | None = _help("examine only the file's first N episodes", None)
+    check_split_seeds: bool = _help("refuse seeds outside the split's range", True)
+    progress: bool = _help("progress bar", True)
+
+
+@dataclass
+class ExportTrajectoriesConfig:
+    """``uatorchrl export-trajectories``: keyframe demos -> a ManiSkill .h5 + .json file."""
+
+    task: str = _help("the task whose demos to export", MISSING)
+    out: str = _help("the .h5 file to write (the .json is written beside it)", MISSING)
+    demos: str = _help("demo root directory", DEFAULT_DEMOS)
+    split: str = _help("demo split", "train")
+    progress: bool = _help("progress bar", True)
+
+
+@dataclass
+class TrainConfig:
+    """``uatorchrl train``: behaviour cloning of the voxel actor on expert keyframes."""
+
+    demos: str = _help("demo root directory", DEFAULT_DEMOS)
+    tasks: list[str] = _help('task names, or ["all"]', factory=lambda: ["PickCube-v1"])
+    split: str = _help("demo split to train on", "train")
+    model: ModelConfig = _help("the voxel actor", factory=ModelConfig)
+    steps: int = _help("total optimisation steps", 1000)
+    batch: int = _help("keyframes per step", 8)
+    lr: float = _help("peak learning rate (Adam)", 5e-4)
+    weight_decay: float = _help("Adam weight decay", 0.0)
+    lr_schedule: str = _help("constant, or cosine (linear warm-up, cosine decay to 0)", "constant")
+    warmup: int = _help("linear warm-up steps (cosine only)", 0)
+    val_fraction: float = _help("episodes held out per task for validation", 0.1)
+    val_every: int = _help("validate every N steps", 100)
+    log_every: int = _help("log training scalars every N steps", 10)
+    checkpoint_every: int = _help("write <out>/checkpoint.pt every N steps", 100)
+    snapshots: list[float] = _help(
+        "also export <out>/policy_<step>.pt at these fractions of steps (quality curve)",
+        factory=list,
+    )
+    out: str = _help("run directory", "runs/default")
+    resume: bool = _help("continue from <out>/checkpoint.pt", False)
+    bf16: bool = _help("bfloat16 autocast for the forward pass", False)
+    augment: bool = _help("SE(3) augmentation (PerAct's)", True)
+    seed: int = _help("random seed", 0)
+    device: str = _help("cpu or cuda", "cpu")
+    threads: int | None = _help("torch CPU threads (null: torch's default)", None)
+    logger: str = _help("csv, tensorboard, wandb or mlflow (torchrl loggers)", "csv")
+    progress: bool = _help("progress bar", True)
+
+
+@dataclass
+class CalibrateConfig:
+    """``uatorchrl calibrate``: fit per-task temperatures on the calibration demonstrations."""
+
+    checkpoint: str = _help("policy or training checkpoint", DEFAULT_CHECKPOINT)
+    demos: str = _help("demo root directory", DEFAULT_DEMOS)
+    tasks: list[str] | None = _help("null: the checkpoint's tasks", None)
+    split: str = _help("demo split to calibrate on", "calib")
+    episodes: int = _help("calibration episodes per task (the paper's 25)", 25)
+    per_head: bool = _help("one temperature per head instead of the paper's shared one", False)
+    bins: int = _help("reliability-diagram / ECE bins", 15)
+    batch: int = _help("keyframes per forward pass", 8)
+    out: str | None = _help("null: <checkpoint dir>/calibration", None)
+    threads: int | None = _help("torch CPU threads", None)
+
+
+@dataclass
+class SweepConfig:
+    """``uatorchrl sweep``: choose tau (and D) by cross-validation on the calibration split."""
+
+    checkpoint: str = _help("policy or training checkpoint", DEFAULT_CHECKPOINT)
+    demos: str = _help("demo root directory", DEFAULT_DEMOS)
+    tasks: list[str] | None = _help("null: the checkpoint's tasks", None)
+    split: str = _help("demo split", "calib")
+    episodes: int = _help("calibration episodes per task", 25)
+    folds: int = _help("cross-validation folds (split by episode)", 5)
+    taus: list[float] = _help(
+        "neighbourhood radii to try (voxels)", factory=lambda: [1.5, 2.0, 3.0, 4.0, 5.0, 7.0]
+    )
+    distances: list[str] = _help("euclidean and/or squared", factory=lambda: ["euclidean"])
+    search_sizes: list[float] = _help("Algorithm 2's D values to try as well", factory=list)
+    tolerance: float = _help("a hit: the chosen voxel within this many voxels of the expert's", 2.0)
+    calibrated: bool = _help("select on temperature-scaled logits (fitted per fold)", True)
+    batch: int = _help("keyframes per forward pass", 8)
+    out: str | None = _help("null: <checkpoint dir>/calibration/selector.json", None)
+    threads: int | None = _help("torch CPU threads", None)
+
+
+@dataclass
+class EvaluateConfig:
+    """``uatorchrl evaluate``: deployment strategies on held-out seeds, paired, resumable."""
+
+    checkpoint: str = _help("policy checkpoint", DEFAULT_CHECKPOINT)
+    temperatures: str | None = _help(
+        "temperature file (null: <checkpoint dir>/calibration/temperatures.json)", None
+    )
+    selector_file: str | None = _help(
+        "uatorchrl sweep's selector.json; its choice replaces selector.* (command line wins)",
+        None,
+    )
+    tasks: list[str] | None = _help("null: the tasks the checkpoint was trained on", None)
+    strategies: list[str] = _help(
+        "greedy, ua-uncalibrated, ua-calibrated",
+        factory=lambda: ["greedy", "ua-uncalibrated", "ua-calibrated"],
+    )
+    episodes: int = _help("test seeds per task (the same seeds for every strategy)", 50)
+    split: str = _help("seed split", "test")
+    seed_offset: int = _help("first seed inside the split", 0)
+    selector: SelectorConfig = _help("the uncertainty-aware selector", factory=SelectorConfig)
+    collector: CollectorConfig = _help("how episodes run", factory=CollectorConfig)
+    cameras: str = _help("camera set of the keyframe env", "default")
+    video: int = _help("write an mp4 of the first N episodes per task and strategy", 0)
+    out: str = _help("results directory (resumes what is there)", "outputs/evaluate")
+    threads: int = _help("torch threads of the main process", 1)
+    bootstrap: int = _help("paired-bootstrap resamples for the CI", 10000)
+    logger: str | None = _help("also log the success table to csv/tensorboard/wandb/mlflow", None)
+    progress: bool = _help("progress bar", True)
+
+
+C = TypeVar("C")
+
+
+# ---------------------------------------------------------------------- loading
+def _key_of(err: OmegaConfBaseException) -> str:
+    key = getattr(err, "full_key", None) or getattr(err, "key", None)
+    if key:
+        return str(key)
+    m = re.search(r"[Kk]ey '([^']+)'", str(err))
+    return m.group(1) if m else "?"
+
+
+def _leaf_keys(schema: type) -> list[str]:
+    out = []
+    for f in dataclasses.fields(schema):
+        if dataclasses.is_dataclass(f.type):
+            out.extend(f"{f.name}.{k}" for k in _leaf_keys(f.type))
+        else:
+            out.append(f.name)
+    return out
+
+
+def _merge(base: DictConfig, layer: Any, where: str, schema: type) -> DictConfig:
+    try:
+        return OmegaConf.merge(base, layer)
+    except OmegaConfBaseException as err:
+        key = _key_of(err)
+        msg = str(err).splitlines()[0]
+        if "not in struct" in msg or "Key '" in msg and "not" in msg:
+            raise ConfigError(
+                f"unknown config key {key!r} (from {where}); the keys are: "
+                + ", ".join(_leaf_keys(schema))
+            ) from None
+        raise ConfigError(f"bad value for config key {key!r} (from {where}): {msg}") from None
+
+
+def parse_overrides(overrides: Sequence[str]) -> DictConfig:
+    """``["a=1", "b.c=[x,y]"]`` as an OmegaConf node (values parsed as YAML).
+
+    Raises:
+        ConfigError: an item is not ``key=value``.
+    """
+    for item in overrides:
+        if "=" not in item or item.startswith("="):
+            raise ConfigError(
+                f"override {item!r} is not key=value (e.g. episodes=10 or selector.tau=2)"
+            )
+    try:
+        return OmegaConf.from_dotlist(list(overrides))
+    except OmegaConfBaseException as err:
+        raise ConfigError(f"cannot parse overrides {list(overrides)}: {err}") from None
+
+
+def load_config(
+    schema: type[C],
+    path: str | os.PathLike | None = None,
+    overrides: Sequence[str] = (),
+) -> C:
+    """The schema's defaults, then the YAML file at ``path``, then the ``key=value`` overrides.
+
+    Args:
+        schema: one of the ``*Config`` dataclasses.
+        path: a YAML file, or ``None``.
+        overrides: ``key=value`` strings (hydra's syntax; nested keys with dots).
+
+    Returns:
+        An instance of ``schema``, type-checked; its ``_overrides`` attribute lists the keys
+        given on the command line (they win over a selector file, for example).
+
+    Raises:
+        ConfigError: a missing file, an unknown key, a value of the wrong type.
+    """
+    base = OmegaConf.structured(schema)
+    OmegaConf.set_struct(base, True)
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"config file {p} not found (the recipes' configs: {CONFIG_DIR})")
+        try:
+            layer = OmegaConf.load(p)
+        except Exception as err:  # noqa: BLE001 - any YAML error is a bad file
+            raise ConfigError(f"cannot read config file {p}: {err}") from None
+        base = _merge(base, layer, str(p), schema)
+    cli = parse_overrides(overrides)
+    base = _merge(base, cli, "the command line", schema)
+    try:
+        obj = OmegaConf.to_object(base)
+    except OmegaConfBaseException as err:
+        key = _key_of(err)
+        raise ConfigError(f"config key {key!r} is required: set {key}=...") from None
+    explicit = sorted(item.split("=", 1)[0].strip() for item in overrides)
+    object.__setattr__(obj, "_overrides", explicit)
+    return obj
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """A config as plain JSON-able data (for run files and fingerprints)."""
+    return dataclasses.asdict(cfg)
+
+
+def config_help(schema: type, prefix: str = "") -> str:
+    """One line per key: ``name (type, default): help`` (what ``--help`` prints)."""
+    lines = []
+    for f in dataclasses.fields(schema):
+        name = prefix + f.name
+        if dataclasses.is_dataclass(f.type):
+            lines.append(f"  {name}.*: {f.metadata.get('help', '')}")
+            lines.append(config_help(f.type, prefix=name + "."))
+            continue
+        if f.default is not dataclasses.MISSING:
+            default = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            default = f.default_factory()
+        else:
+            default = "required"
+        typ = str(f.type).replace("typing.", "") if hasattr(f.type, "__args__") else f.type.__name__
+        lines.append(f"  {name} ({typ}, default {default!r}): {f.metadata.get('help', '')}")
+    return "\n".join(lines)

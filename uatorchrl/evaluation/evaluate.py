@@ -1,0 +1,252 @@
+"""Evaluate deployment strategies of a voxel actor on held-out seeds: paired, resumable, reported.
+
+:func:`evaluate` runs every ``(task, strategy)`` of an
+:class:`~uatorchrl.config.EvaluateConfig` on the same test seeds (paired) through TorchRL
+collectors (:func:`~uatorchrl.evaluation.rollout.run_episodes`), appends each finished episode to
+``<out>/episodes.jsonl`` with its fingerprint (:mod:`uatorchrl.evaluation.store`), skips what an
+earlier run of the same settings finished, and rewrites the report
+(:func:`~uatorchrl.evaluation.report.summarise`) after every block.
+
+Examples:
+    >>> from uatorchrl.config import EvaluateConfig, load_config
+    >>> cfg = load_config(EvaluateConfig, overrides=["tasks=[PickCube-v1]", "episodes=2"])
+    >>> run = resolve(cfg)  # checks the checkpoint, tasks, temperatures  # doctest: +SKIP
+    >>> result = evaluate(cfg)  # doctest: +SKIP
+    >>> result["average"]["greedy"]["success"]  # doctest: +SKIP
+    0.5
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+from uatorchrl.checkpoint import check_tasks, read_checkpoint
+from uatorchrl.config import EvaluateConfig
+from uatorchrl.data.splits import check_split, split_seeds
+from uatorchrl.envs.tasks import task_names
+from uatorchrl.errors import ConfigError
+from uatorchrl.evaluation.report import summarise
+from uatorchrl.evaluation.store import (
+    EPISODES_FILE,
+    EpisodeLog,
+    current_rows,
+    fingerprint,
+    read_episodes,
+    sha256_file,
+    write_run_file,
+)
+
+__all__ = ["evaluate", "resolve"]
+
+_SELECTOR_FILE_KEYS = {
+    "tau": "tau",
+    "distance": "distance",
+    "selection": "method",
+    "search_size": "search_size",
+}
+"""selector.json's ``chosen`` keys -> ``selector.*`` config keys."""
+
+
+def _check_positive(name: str, value: Any) -> None:
+    if not isinstance(value, int) or value < 1:
+        raise ConfigError(f"{name} must be a positive integer, got {value!r}: set {name}=N")
+
+
+def resolve(cfg: EvaluateConfig) -> dict[str, Any]:
+    """Check a config against the checkpoint, the task registry and the temperature file.
+
+    Returns:
+        The run's settings as a flat dict: the config's values, the tasks, the selector (with a
+        selector file's choice applied unless a ``selector.*`` key was set on the command line),
+        the seeds and the SHA-256 of the checkpoint and temperature files (the fingerprints'
+        inputs).
+
+    Raises:
+        ConfigError: unknown task or strategy, a task the checkpoint was not trained on
+            (:class:`~uatorchrl.errors.TaskNotInCheckpointError`), a missing temperature or
+            selector file, bad numbers.
+        uatorchrl.checkpoint.CheckpointError: a missing, corrupt or mismatched checkpoint.
+    """
+    from uatorchrl.modules import TemperatureScaler
+    from uatorchrl.policy import STRATEGIES
+
+    ckpt_path = Path(cfg.checkpoint)
+    ckpt = read_checkpoint(ckpt_path)
+    trained = list(ckpt.get("tasks", []))
+    tasks = list(cfg.tasks or trained)
+    known = set(task_names())
+    bad = [t for t in tasks if t not in known]
+    if bad:
+        raise ConfigError(f"unknown task(s) {bad}; the tasks are {sorted(known)}")
+    check_tasks(trained, tasks, ckpt_path)
+    strategies = list(cfg.strategies)
+    bad = [s for s in strategies if s not in STRATEGIES]
+    if bad or not strategies:
+        raise ConfigError(
+            f"unknown strategy(ies) {bad}; choose from {list(STRATEGIES)} (strategies=[...])"
+        )
+    try:
+        check_split(cfg.split)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from exc
+    _check_positive("episodes", cfg.episodes)
+    _check_positive("collector.workers", cfg.collector.workers)
+    mk = cfg.collector.max_keyframes
+    if mk is not None and mk < 1:
+        raise ConfigError(f"collector.max_keyframes must be >= 1 or null, got {mk!r}")
+    if cfg.collector.backend not in ("local", "ray"):
+        raise ConfigError(f"collector.backend must be local or ray, got {cfg.collector.backend!r}")
+    if cfg.cameras != "default":
+        raise ConfigError(f"cameras must be 'default', got {cfg.cameras!r}")
+    if cfg.video < 0:
+        raise ConfigError(f"video must be >= 0 (episodes per task and strategy), got {cfg.video}")
+    selector = dataclasses.asdict(cfg.selector)
+    explicit = set(getattr(cfg, "_overrides", ()))
+    if cfg.selector_file:
+        sel_path = Path(cfg.selector_file)
+        if not sel_path.is_file():
+            raise ConfigError(
+                f"selector file {sel_path} not found; run `uatorchrl sweep` or set "
+                "selector_file=null"
+            )
+        chosen = json.loads(sel_path.read_text()).get("chosen", {})
+        for file_key, key in _SELECTOR_FILE_KEYS.items():
+            if (
+                file_key in chosen
+                and f"selector.{key}" not in explicit
+                and "selector" not in explicit
+            ):
+                selector[key] = chosen[file_key]
+    if selector["method"] not in ("exact", "sparse"):
+        raise ConfigError(f"selector.method must be exact or sparse, got {selector['method']!r}")
+    temps = cfg.temperatures or str(ckpt_path.parent / "calibration" / "temperatures.json")
+    temps_sha = None
+    if "ua-calibrated" in strategies:
+        if not Path(temps).is_file():
+            raise ConfigError(
+                f"temperature file {temps} not found (needed by ua-calibrated); run "
+                f"`uatorchrl calibrate checkpoint={ckpt_path}` or set temperatures=<file>"
+            )
+        scaler = TemperatureScaler.load(temps)
+        missing = [t for t in tasks if t not in scaler.tasks]
+        if missing:
+            raise ConfigError(
+                f"{temps} has no temperature for {missing}; calibrate them with `uatorchrl "
+                f"calibrate checkpoint={ckpt_path} tasks=[{','.join(missing)}]`"
+            )
+        temps_sha = sha256_file(temps)
+    off = int(cfg.seed_offset)
+    return {
+        "checkpoint": str(ckpt_path),
+        "checkpoint_sha256": sha256_file(ckpt_path),
+        "temperatures": temps,
+        "temperatures_sha256": temps_sha,
+        "tasks": tasks,
+        "strategies": strategies,
+        "episodes": cfg.episodes,
+        "split": cfg.split,
+        "seed_offset": off,
+        "seeds": list(split_seeds(cfg.split, off, off + int(cfg.episodes))),
+        # flat selector keys: what the fingerprints hash (kept from the first results files)
+        "tau": float(selector["tau"]),
+        "distance": selector["distance"],
+        "selection": selector["method"],
+        "search_size": selector["search_size"],
+        "workers": cfg.collector.workers,
+        "backend": cfg.collector.backend,
+        "ray_address": cfg.collector.ray_address,
+        "max_keyframes": mk,
+        "cameras": cfg.cameras,
+        "video": cfg.video,
+        "out": cfg.out,
+        "threads": cfg.threads,
+        "bootstrap": cfg.bootstrap,
+        "logger": cfg.logger,
+        "progress": cfg.progress,
+    }
+
+
+def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
+    """Run (or resume) the evaluation a config describes; returns the summary.
+
+    Raises:
+        ConfigError, CheckpointError: see :func:`resolve`.
+    """
+    import torch
+    from tqdm import tqdm
+
+    from uatorchrl.checkpoint import load_actor
+    from uatorchrl.evaluation.rollout import run_episodes
+    from uatorchrl.modules import TemperatureScaler
+    from uatorchrl.policy import make_policy
+
+    run = resolve(cfg)
+    if run["threads"]:
+        torch.set_num_threads(int(run["threads"]))
+    out = Path(run["out"])
+    write_run_file(out, run)
+    rows = read_episodes(out)
+    have = {(r["task"], r["strategy"], r["seed"]) for r in current_rows(run, rows)}
+    todo = {
+        (t, s): [x for x in run["seeds"] if (t, s, x) not in have]
+        for t in run["tasks"]
+        for s in run["strategies"]
+    }
+    n_todo = sum(len(v) for v in todo.values())
+    n_all = len(run["seeds"]) * len(run["tasks"]) * len(run["strategies"])
+    print(f"{n_all - n_todo} of {n_all} episodes already in {out / EPISODES_FILE}; {n_todo} to run")
+    actor, _ = load_actor(run["checkpoint"])
+    scaler = (
+        TemperatureScaler.load(run["temperatures"])
+        if "ua-calibrated" in run["strategies"]
+        else None
+    )
+    log = EpisodeLog(out / EPISODES_FILE)
+    bar = tqdm(total=n_all, initial=n_all - n_todo, disable=not run["progress"], desc="episodes")
+    sel_kwargs = {"search_size": run["search_size"]} if run["search_size"] else {}
+    backend = {}
+    if run["backend"] != "local":
+        backend = {"backend": run["backend"], "ray_address": run["ray_address"]}
+    try:
+        for (task, strategy), pending in todo.items():
+            if not pending:
+                continue
+            policy = make_policy(
+                actor,
+                strategy,
+                scaler=scaler,
+                tau=run["tau"],
+                distance=run["distance"],
+                selection=run["selection"],
+                **sel_kwargs,
+            )
+            bar.set_postfix_str(f"{task} {strategy}")
+            t0 = time.perf_counter()
+
+            def record(res: dict[str, Any], strategy: str = strategy) -> None:
+                row = {"strategy": strategy, "fingerprint": fingerprint(run, strategy), **res}
+                log.write(row)
+                rows.append(row)
+
+            run_episodes(
+                task,
+                policy,
+                pending,
+                workers=int(run["workers"]),
+                max_keyframes=run["max_keyframes"],
+                on_episode=record,
+                progress=bar,
+                **backend,
+            )
+            bar.write(
+                f"{task} {strategy}: {len(pending)} episodes in {time.perf_counter() - t0:.0f} s"
+            )
+            summarise(run, rows, out)
+    finally:
+        bar.close()
+        log.close()
+    return summarise(run, rows, out)

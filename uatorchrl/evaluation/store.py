@@ -1,0 +1,146 @@
+"""The evaluation's results on disk: an append-only episode log, fingerprints, the run file.
+
+An evaluation writes every finished episode at once to ``<out>/episodes.jsonl``, one JSON line,
+flushed and fsync'ed, tagged with a *fingerprint*: a hash of exactly the settings that episode
+depends on (:data:`FINGERPRINT_KEYS`). Started again, the evaluation reuses the rows whose
+fingerprint, task and seed match and runs only the rest; rows of other settings stay in the file,
+unused (so changing tau re-runs the uncertainty-aware strategies but keeps the greedy episodes).
+
+Examples:
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> out = Path(tempfile.mkdtemp())
+    >>> run = {"checkpoint_sha256": "ab", "split": "test", "max_keyframes": 10,
+    ...        "cameras": "default", "tasks": ["PickCube-v1"], "strategies": ["greedy"],
+    ...        "seeds": [2000000]}
+    >>> log = EpisodeLog(out / EPISODES_FILE)
+    >>> log.write({"task": "PickCube-v1", "strategy": "greedy", "seed": 2000000,
+    ...            "fingerprint": fingerprint(run, "greedy"), "success": True})
+    >>> log.close()
+    >>> [r["success"] for r in current_rows(run, read_episodes(out))]
+    [True]
+    >>> run["max_keyframes"] = 5  # another setting: the row is not this run's
+    >>> current_rows(run, read_episodes(out))
+    []
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "EPISODES_FILE",
+    "FINGERPRINT_KEYS",
+    "RUN_FILE",
+    "EpisodeLog",
+    "current_rows",
+    "fingerprint",
+    "read_episodes",
+    "sha256_file",
+    "write_run_file",
+]
+
+EPISODES_FILE = "episodes.jsonl"
+RUN_FILE = "run.json"
+FINGERPRINT_KEYS: dict[str, tuple[str, ...]] = {
+    "greedy": ("checkpoint_sha256", "split", "max_keyframes", "cameras"),
+    "ua-uncalibrated": (
+        "checkpoint_sha256",
+        "split",
+        "max_keyframes",
+        "cameras",
+        "tau",
+        "distance",
+        "selection",
+        "search_size",
+    ),
+}
+FINGERPRINT_KEYS["ua-calibrated"] = FINGERPRINT_KEYS["ua-uncalibrated"] + ("temperatures_sha256",)
+"""What an episode of each strategy depends on: a resumed run reuses an episode only if these
+match."""
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    """The SHA-256 of a file's bytes (what the fingerprints hold for checkpoints)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def fingerprint(run: dict[str, Any], strategy: str) -> str:
+    """A short hash of the settings an episode of ``strategy`` depends on."""
+    keys = FINGERPRINT_KEYS[strategy]
+    blob = json.dumps({k: run.get(k) for k in keys}, sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def write_run_file(out: Path, run: dict[str, Any]) -> None:
+    """``<out>/run.json``: the resolved settings and the strategies' fingerprints (atomic)."""
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = out / (RUN_FILE + ".tmp")
+    prints = {s: fingerprint(run, s) for s in run["strategies"]}
+    tmp.write_text(json.dumps({"fingerprints": prints, "config": run}, indent=1, default=str))
+    os.replace(tmp, out / RUN_FILE)
+
+
+def current_rows(run: dict[str, Any], rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The rows that belong to this run (matching fingerprint, task and seed), the last one per
+    ``(task, strategy, seed)``."""
+    prints = {s: fingerprint(run, s) for s in run["strategies"]}
+    seeds = set(run["seeds"])
+    keep: dict[tuple[str, str, int], dict[str, Any]] = {}
+    for r in rows:
+        s = r.get("strategy")
+        if (
+            s in prints
+            and r.get("fingerprint") == prints[s]
+            and r.get("task") in run["tasks"]
+            and r.get("seed") in seeds
+        ):
+            keep[(r["task"], s, r["seed"])] = r
+    return list(keep.values())
+
+
+def read_episodes(out: Path) -> list[dict[str, Any]]:
+    """The episodes already in ``<out>/episodes.jsonl`` (a torn last line is ignored)."""
+    path = Path(out) / EPISODES_FILE
+    rows = []
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue  # an interrupted write; that episode runs again
+    return rows
+
+
+class EpisodeLog:
+    """Append-only JSON-lines log of finished episodes, flushed and fsync'ed per line.
+
+    Args:
+        path: the log file; a torn last line (an interrupted write) is dropped on open.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        if self.path.is_file():
+            text = self.path.read_text()
+            if text and not text.endswith("\n"):
+                self.path.write_text(text[: text.rfind("\n") + 1])
+        self._f = open(self.path, "a")
+
+    def write(self, row: dict[str, Any]) -> None:
+        """Append one row and make it durable before returning."""
+        self._f.write(json.dumps(row) + "\n")
+        self._f.flush()
+        os.fsync(self._f.fileno())
+
+    def close(self) -> None:
+        """Close the file."""
+        self._f.close()
