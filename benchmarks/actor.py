@@ -6,10 +6,14 @@ configuration, the median latency of one keyframe decision at batch 1 split into
 actor forward and uncertainty-aware selection (exact, tau 5), and the training throughput of
 one Adam step on the summed cross-entropy of the four heads at batch 8 (fp32 and bf16 autocast).
 
+Variants are ``decoder/layout`` pairs: the layout of the Conv3d weights, ``channels_last`` (the
+actor's default) or ``contiguous`` (the layout before it: the old path), so the speed-up of the
+change is measured side by side in one run, the training steps interleaved.
+
 Usage::
 
-    python benchmarks/actor.py                    # the "cpu" configuration, conv vs linear decoder
-    python benchmarks/actor.py --config cpu --decoders conv --repeats 5 --json out.json
+    python benchmarks/actor.py          # cpu config: conv contiguous (old) vs conv channels-last vs linear
+    python benchmarks/actor.py --variants conv/contiguous conv/channels_last --threads 1 --json out.json
 """
 
 from __future__ import annotations
@@ -66,10 +70,52 @@ def median_time(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
-def bench(cfg: VoxelActorConfig, batch_size: int, repeats: int) -> dict:
-    """Decision latency (batch 1) and training throughput (batch ``batch_size``) of one config."""
-    actor = VoxelActor.from_config(cfg)
+LAYOUTS = {"channels_last": torch.channels_last_3d, "contiguous": torch.contiguous_format}
+"""Conv-weight memory formats: channels_last is the actor's default since it measured faster;
+contiguous is the layout before that change (the old path)."""
+
+
+def make_variant(config: str, decoder: str, layout: str, batch_size: int) -> dict:
+    """An actor of one decoder and weight layout, its optimiser and a fixed training batch."""
+    cfg = VoxelActorConfig.named(config, decoder=decoder)
+    torch.manual_seed(0)
+    actor = VoxelActor.from_config(cfg).to(memory_format=LAYOUTS[layout])
     voxelizer = Voxelizer(voxels=cfg.voxels)
+    batch = voxelizer(observation(batch_size, seed=1))
+    labels = {
+        "translation": torch.randint(0, cfg.voxels, (batch_size, 3)),
+        "rotation": torch.randint(0, cfg.rotation_bins, (batch_size, 3)),
+        "gripper": torch.randint(0, 2, (batch_size,)),
+        "collision": torch.randint(0, 2, (batch_size,)),
+    }
+    opt = torch.optim.Adam(actor.parameters(), lr=1e-4)
+    return {
+        "name": f"{decoder}/{layout}",
+        "cfg": cfg,
+        "actor": actor,
+        "voxelizer": voxelizer,
+        "batch": batch,
+        "labels": labels,
+        "opt": opt,
+    }
+
+
+def train_step(v: dict, bf16: bool) -> float:
+    """Seconds of one Adam step on the summed cross-entropy of the four heads."""
+    actor, opt = v["actor"], v["opt"]
+    actor.train()
+    t0 = time.perf_counter()
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        loss, _ = bc_loss(actor(v["batch"].clone()), v["labels"])
+    opt.zero_grad()
+    loss.backward()
+    opt.step()
+    return time.perf_counter() - t0
+
+
+def decision(v: dict, repeats: int) -> dict:
+    """Median voxelize / forward / select latency of one decision at batch 1 (ms)."""
+    actor, voxelizer = v["actor"], v["voxelizer"]
     selector = UncertaintyAwareSelector(method="exact", tau=5.0, logits_key="logits")
     one = observation(1)[0]
     actor.eval()
@@ -79,76 +125,85 @@ def bench(cfg: VoxelActorConfig, batch_size: int, repeats: int) -> dict:
         t_fwd = median_time(lambda: actor(grid.clone()), repeats)
         logits = actor(grid.clone())
         t_sel = median_time(lambda: selector(logits.clone()), repeats)
-    decision = t_vox + t_fwd + t_sel
-
-    batch = voxelizer(observation(batch_size, seed=1))
-    labels = {
-        "translation": torch.randint(0, cfg.voxels, (batch_size, 3)),
-        "rotation": torch.randint(0, cfg.rotation_bins, (batch_size, 3)),
-        "gripper": torch.randint(0, 2, (batch_size,)),
-        "collision": torch.randint(0, 2, (batch_size,)),
-    }
-    actor.train()
-    opt = torch.optim.Adam(actor.parameters(), lr=1e-4)
-
-    def step(bf16: bool) -> None:
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            loss, _ = bc_loss(actor(batch.clone()), labels)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-
-    t_step = median_time(lambda: step(False), max(2, repeats // 2))
-    t_step_bf16 = median_time(lambda: step(True), max(2, repeats // 2))
     return {
-        "decoder": cfg.decoder,
-        "parameters": actor.param_count(),
         "voxelize_ms": 1e3 * t_vox,
         "forward_ms": 1e3 * t_fwd,
         "select_ms": 1e3 * t_sel,
-        "decision_ms": 1e3 * decision,
-        "train_step_s": t_step,
-        "train_samples_per_s": batch_size / t_step,
-        "train_step_bf16_s": t_step_bf16,
-        "train_samples_per_s_bf16": batch_size / t_step_bf16,
+        "decision_ms": 1e3 * (t_vox + t_fwd + t_sel),
     }
+
+
+def bench(variants: list[dict], batch_size: int, repeats: int) -> list[dict]:
+    """Decision latency and training throughput of every variant; the training steps of the
+    variants are interleaved round by round, so background load hits them alike."""
+    steps = {(v["name"], bf16): [] for v in variants for bf16 in (False, True)}
+    for v in variants:  # warm-up (oneDNN primitive creation)
+        train_step(v, True)
+    for _ in range(max(2, repeats // 2)):
+        for v in variants:
+            for bf16 in (True, False):
+                steps[v["name"], bf16].append(train_step(v, bf16))
+    results = []
+    for v in variants:
+        t_step = statistics.median(steps[v["name"], False])
+        t_bf16 = statistics.median(steps[v["name"], True])
+        results.append(
+            {
+                "variant": v["name"],
+                "decoder": v["cfg"].decoder,
+                "parameters": v["actor"].param_count(),
+                **decision(v, repeats),
+                "train_step_s": t_step,
+                "train_samples_per_s": batch_size / t_step,
+                "train_step_bf16_s": t_bf16,
+                "train_samples_per_s_bf16": batch_size / t_bf16,
+                "train_steps_per_s_bf16": 1.0 / t_bf16,
+            }
+        )
+    return results
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--config", default="cpu")
     ap.add_argument(
-        "--decoders", nargs="+", default=["conv", "linear"], help="translation decoders to compare"
+        "--variants",
+        nargs="+",
+        default=["conv/contiguous", "conv/channels_last", "linear/channels_last"],
+        help="decoder/layout pairs (layouts: channels_last, the default, or contiguous, the old)",
     )
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--batch", type=int, default=8)
+    ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     print(machine_line())
-    results = []
-    for dec in args.decoders:
-        cfg = VoxelActorConfig.named(args.config, decoder=dec)
-        res = bench(cfg, args.batch, args.repeats)
-        results.append(res)
-        print(
-            f"config {args.config}, decoder {dec}: V={cfg.voxels}, {res['parameters']:,} parameters"
-        )
+    variants = [
+        make_variant(args.config, *name.split("/"), batch_size=args.batch) for name in args.variants
+    ]
+    results = bench(variants, args.batch, args.repeats)
+    for res in results:
+        print(f"config {args.config}, {res['variant']}: {res['parameters']:,} parameters")
         print(
             f"  decision (batch 1): voxelize {res['voxelize_ms']:.1f} ms + forward "
             f"{res['forward_ms']:.1f} ms + select {res['select_ms']:.1f} ms = "
             f"{res['decision_ms']:.1f} ms (target <= 150 ms)"
         )
         print(
-            f"  training (batch {args.batch}): fp32 {res['train_step_s']:.2f} s/step = "
-            f"{res['train_samples_per_s']:.1f} samples/s; bf16 autocast "
-            f"{res['train_step_bf16_s']:.2f} s/step = {res['train_samples_per_s_bf16']:.1f} "
-            f"samples/s ({res['train_step_s'] / res['train_step_bf16_s']:.2f}x)"
+            f"  training (batch {args.batch}): fp32 {res['train_step_s']:.2f} s/step; bf16 "
+            f"autocast {res['train_step_bf16_s']:.2f} s/step = "
+            f"{res['train_steps_per_s_bf16']:.2f} steps/s = "
+            f"{res['train_samples_per_s_bf16']:.1f} samples/s"
         )
-    if len(results) > 1:
-        a, b = results[0], results[1]
+    base = results[0]
+    for res in results[1:]:
         print(
-            f"{a['decoder']} / {b['decoder']}: decision {a['decision_ms'] / b['decision_ms']:.2f}x, "
-            f"bf16 train step {a['train_step_bf16_s'] / b['train_step_bf16_s']:.2f}x"
+            f"{res['variant']} vs {base['variant']}: bf16 train step "
+            f"{base['train_step_bf16_s'] / res['train_step_bf16_s']:.2f}x faster, fp32 "
+            f"{base['train_step_s'] / res['train_step_s']:.2f}x, decision "
+            f"{base['decision_ms'] / res['decision_ms']:.2f}x"
         )
     if args.json:
         with open(args.json, "w") as f:

@@ -201,3 +201,31 @@ def test_wrong_number_of_instructions():
         td = make_td(16, (3,))
         td.set_non_tensor("language_instruction", ["a", "b"])
         actor(td)
+
+
+@pytest.mark.parametrize("decoder", ["conv", "linear"])
+def test_channels_last_weights_compute_what_contiguous_weights_compute(decoder):
+    # The actor keeps its Conv3d weights channels-last (a training-speed choice); the logits and
+    # the gradients must be those of the plain contiguous layout, up to float summation order.
+    cfg = VoxelActorConfig(**{**TINY.__dict__, "decoder": decoder})
+    torch.manual_seed(0)
+    fast = VoxelActor(cfg, encoder=WordEmbeddingEncoder(dim=16, max_tokens=8))
+    conv_weights = [m.weight for m in fast.modules() if isinstance(m, torch.nn.Conv3d)]
+    assert conv_weights and all(
+        w.is_contiguous(memory_format=torch.channels_last_3d) for w in conv_weights
+    )
+    plain = VoxelActor(cfg, encoder=WordEmbeddingEncoder(dim=16, max_tokens=8))
+    plain.load_state_dict(fast.state_dict())
+    plain.to(memory_format=torch.contiguous_format)
+    assert all(m.weight.is_contiguous() for m in plain.modules() if isinstance(m, torch.nn.Conv3d))
+    td = make_td(16, (2,))
+    out_fast, out_plain = fast(td.clone()), plain(td.clone())
+    for h in HEADS:
+        torch.testing.assert_close(
+            out_fast["logits", h], out_plain["logits", h], atol=1e-5, rtol=1e-4
+        )
+    sum(out_fast["logits", h].float().square().mean() for h in HEADS).backward()
+    sum(out_plain["logits", h].float().square().mean() for h in HEADS).backward()
+    grads = dict(plain.named_parameters())
+    for name, p in fast.named_parameters():
+        torch.testing.assert_close(p.grad, grads[name].grad, atol=1e-5, rtol=1e-3, msg=name)

@@ -38,6 +38,7 @@ from uatorchrl.config import (
     DemosConfig,
     EvaluateConfig,
     ExportTrajectoriesConfig,
+    FaithfulnessConfig,
     ImportTrajectoriesConfig,
     SweepConfig,
     TrainConfig,
@@ -113,6 +114,40 @@ def run_evaluate(cfg: EvaluateConfig) -> None:
     print(Path(result["config"]["out"], "results.md").read_text())
 
 
+def run_faithfulness(cfg: FaithfulnessConfig) -> None:
+    """Replay experts' keyframes per task; print (and write) the markdown table."""
+    import json
+    import platform
+    import time
+
+    import torch
+
+    from uatorchrl.data.faithfulness import check_task, table
+    from uatorchrl.envs.tasks import task_names
+
+    torch.set_num_threads(1)  # torch threads compete with the software renderer
+    known = list(task_names())
+    tasks = known if list(cfg.tasks) == ["all"] else list(cfg.tasks)
+    unknown = [t for t in tasks if t not in known]
+    if unknown:
+        raise UatorchrlError(f"unknown task(s) {unknown}; the tasks are {known} (or tasks=[all])")
+    rows, t0 = [], time.perf_counter()
+    for task in tasks:
+        rows.append(check_task(task, cfg.episodes, cfg.seed_start, cfg.progress))
+        print(table(rows[-1:]).splitlines()[-1], flush=True)
+    text = (
+        f"Seeds {cfg.seed_start}..{cfg.seed_start + cfg.episodes - 1} per task; machine: "
+        f"{platform.machine()} CPU, {torch.get_num_threads()} torch thread; "
+        f"wall time {time.perf_counter() - t0:.0f} s.\n\n" + table(rows) + "\n"
+    )
+    print(text)
+    if cfg.out:
+        Path(cfg.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(cfg.out).write_text(text)
+    if cfg.json:
+        Path(cfg.json).write_text(json.dumps(rows, indent=1))
+
+
 def run_import_trajectories(cfg: ImportTrajectoriesConfig) -> None:
     """Import ManiSkill trajectories (faithful episodes only) into a demo split."""
     import torch
@@ -162,6 +197,9 @@ COMMANDS: dict[str, Command] = {
     "calibrate": Command(CalibrateConfig, run_calibrate, "fit per-task temperatures"),
     "sweep": Command(SweepConfig, run_sweep, "choose the selector by cross-validation"),
     "evaluate": Command(EvaluateConfig, run_evaluate, "evaluate deployment strategies"),
+    "faithfulness": Command(
+        FaithfulnessConfig, run_faithfulness, "do expert keyframes replay through the env?"
+    ),
     "import-trajectories": Command(
         ImportTrajectoriesConfig, run_import_trajectories, "ManiSkill .h5 demos -> keyframe demos"
     ),
@@ -184,8 +222,8 @@ def _parser(name: str) -> argparse.ArgumentParser:
     default = default_config_file(name)
     p = argparse.ArgumentParser(
         prog=f"uatorchrl {name}",
-        description=f"{cmd.description}. Config keys (set with key=value; nested keys with dots):"
-        f"\n{config_help(cmd.schema)}",
+        description=f"{cmd.description}\n\nconfig keys (set with key=value; nested keys with "
+        f"dots; values as YAML):\n{config_help(cmd.schema)}",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument(

@@ -43,6 +43,7 @@ __all__ = [
     "DemosConfig",
     "EvaluateConfig",
     "ExportTrajectoriesConfig",
+    "FaithfulnessConfig",
     "ImportTrajectoriesConfig",
     "ModelConfig",
     "SelectorConfig",
@@ -134,6 +135,18 @@ class DemosConfig:
     allow_version_mismatch: bool = _help(
         "add episodes to a split recorded with other package versions", False
     )
+    progress: bool = _help("progress bars", True)
+
+
+@dataclass
+class FaithfulnessConfig:
+    """``uatorchrl faithfulness``: do the experts' keyframes replay through the keyframe env?"""
+
+    tasks: list[str] = _help('task names, or ["all"]', factory=lambda: ["all"])
+    episodes: int = _help("expert episodes per task (seeds seed_start...)", 20)
+    seed_start: int = _help("first seed", 0)
+    out: str | None = _help("also write the markdown table here", None)
+    json: str | None = _help("also write the rows as JSON here", None)
     progress: bool = _help("progress bars", True)
 
 

@@ -24,10 +24,21 @@ from pathlib import Path
 
 from uatorchrl.errors import ConfigError
 
-__all__ = ["LOGGERS", "make_logger"]
+__all__ = ["LOGGERS", "check_logger", "make_logger"]
 
 LOGGERS = ("csv", "tensorboard", "wandb", "mlflow")
 _PACKAGE = {"tensorboard": "tensorboard", "wandb": "wandb", "mlflow": "mlflow"}
+
+
+def check_logger(kind: str) -> None:
+    """Raise :class:`ConfigError` if ``kind`` is unknown or its package is not installed."""
+    if kind not in LOGGERS:
+        raise ConfigError(f"unknown logger {kind!r}: choose one of {', '.join(LOGGERS)}")
+    if kind in _PACKAGE and importlib.util.find_spec(_PACKAGE[kind]) is None:
+        raise ConfigError(
+            f'logger={kind} needs the {_PACKAGE[kind]} package: pip install -e ".[{kind}]" '
+            "(or use logger=csv)"
+        )
 
 
 def make_logger(kind: str, out: str | os.PathLike, exp_name: str = "logs"):

@@ -35,9 +35,13 @@ from __future__ import annotations
 
 import contextlib
 import io
+import logging
 import math
+import os
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -76,6 +80,26 @@ DEFAULT_CAMERAS: tuple[CameraSpec, ...] = (
     CameraSpec("front_right", eye=(0.45, -0.45, 0.55), target=(-0.05, 0.0, 0.05)),
 )
 """Two cameras in front of the table, left and right of the robot's reach, above it."""
+
+
+_HARMLESS_LOGS = ("No initial pose set for",)
+"""ManiSkill 3.0.1 warns this for every object of every reset (the task's ``_load_scene`` builds
+actors before ``_initialize_episode`` places them); harmless here, and it buries progress bars."""
+
+
+class _DropHarmless(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith(_HARMLESS_LOGS)
+
+
+def _quiet_maniskill() -> None:
+    """Silence ManiSkill's known-harmless messages (once per process); real warnings stay."""
+    from mani_skill import logger
+
+    if not any(isinstance(f, _DropHarmless) for f in logger.filters):
+        logger.addFilter(_DropHarmless())
+    # sapien 3.0.3 deprecates ``component.pose``; ManiSkill's mesh utilities still call it
+    warnings.filterwarnings("ignore", message="component.pose can be ambiguous")
 
 
 def _keyframe_task_class(env_id: str, cameras: Sequence[CameraSpec]):
@@ -135,6 +159,12 @@ class ManiSkillKeyframeEnv(EnvBase):
             not consume one). Collectors reset without arguments, so this is how an evaluation
             gives each collector worker its own list of held-out seeds; once the list is spent,
             seeds come from the generator again.
+        video_dir: write an mp4 of each episode whose seed is in ``video_seeds`` to
+            ``<video_dir>/<task>_<seed:08d>.mp4``, from ManiSkill's 512x512 render camera
+            (a frame every ``video_every`` low-level steps and at each keyframe; ~0.2 s per
+            frame with CPU rendering, so only the episodes asked for are filmed).
+        video_seeds: the episode seeds to film.
+        video_every: low-level steps per video frame.
 
     An episode's seed can be given per reset as ``env.reset(TensorDict(episode_seed=...))``;
     otherwise it is the next of ``episode_seeds``, or drawn from the generator seeded by
@@ -162,6 +192,9 @@ class ManiSkillKeyframeEnv(EnvBase):
         strict_quaternion: bool = False,
         seed: int | None = None,
         episode_seeds: Sequence[int] | None = None,
+        video_dir: str | None = None,
+        video_seeds: Sequence[int] = (),
+        video_every: int = 4,
         device: str | torch.device = "cpu",
     ) -> None:
         super().__init__(device=device, batch_size=torch.Size([]))
@@ -192,6 +225,7 @@ class ManiSkillKeyframeEnv(EnvBase):
         self.workspace_low, self.workspace_high = lo, hi
         self._bounds = torch.cat([lo, hi])
 
+        _quiet_maniskill()
         cls = _keyframe_task_class(self.spec_task.env_id, self.cameras)
         self._env = cls(
             obs_mode="pointcloud",
@@ -207,6 +241,7 @@ class ManiSkillKeyframeEnv(EnvBase):
         self._instruction = self.spec_task.instructions[instruction or 0]
         self._rng = np.random.default_rng(seed)
         self._seed_queue = [int(x) for x in (episode_seeds or ())][::-1]  # pop() from the end
+        self._video = _VideoRecorder(self, video_dir, video_seeds, video_every)
         self._make_specs()
 
     # ------------------------------------------------------------------ specs
@@ -344,6 +379,7 @@ class ManiSkillKeyframeEnv(EnvBase):
             seed = self._seed_queue.pop()
         if seed is None:
             seed = int(self._rng.integers(0, 2**31 - 1))
+        self._video.finish()  # an episode cut short by a collector ends at the next reset
         self._episode_seed = seed
         with self._rendering():
             # Rebuilding the scene at every reset makes a seed reproduce its episode exactly:
@@ -362,6 +398,7 @@ class ManiSkillKeyframeEnv(EnvBase):
             self.instruction_index if self.instruction_index is not None else seed % len(phrasings)
         )
         self._instruction = phrasings[idx]
+        self._video.start(seed)
         out = self.observe()
         out.set("success", torch.tensor([self.success()]))
         out.set("planning_failed", torch.zeros(1, dtype=torch.bool))
@@ -458,14 +495,70 @@ class ManiSkillKeyframeEnv(EnvBase):
         out.set("terminated", torch.tensor([success]))
         out.set("truncated", torch.tensor([truncated]))
         out.set("done", torch.tensor([success or truncated]))
+        self._video.frame()
+        if success or truncated:
+            self._video.finish()
         return out
 
     def close(self, *, raise_if_closed: bool = True) -> None:
         env = getattr(self, "_env", None)
+        video = getattr(self, "_video", None)
+        if video is not None:
+            video.finish()
         if env is not None:
             env.close()
             self._env = None
         super().close(raise_if_closed=raise_if_closed)
+
+
+class _VideoRecorder:
+    """Films chosen episodes of a keyframe env from ManiSkill's render camera into mp4 files.
+
+    The motion planner steps the ManiSkill env directly, so the recorder wraps that env's
+    ``step`` (once, at construction) to take a frame every ``every`` low-level steps.
+    """
+
+    def __init__(self, env, video_dir, seeds, every: int) -> None:
+        self.env, self.every = env, max(1, int(every))
+        self.dir = None if video_dir is None else Path(video_dir)
+        self.seeds = {int(s) for s in seeds}
+        self.frames: list[np.ndarray] | None = None
+        self.seed = None
+        self._steps = 0
+        if self.dir is not None and self.seeds:
+            inner = env._env.step
+
+            def step(*args, **kwargs):
+                out = inner(*args, **kwargs)
+                self._steps += 1
+                if self.frames is not None and self._steps % self.every == 0:
+                    self.frame()
+                return out
+
+            env._env.step = step
+
+    def start(self, seed: int) -> None:
+        self.frames = [] if self.dir is not None and int(seed) in self.seeds else None
+        self.seed, self._steps = int(seed), 0
+        self.frame()
+
+    def frame(self) -> None:
+        if self.frames is not None:
+            img = self.env._env.render_rgb_array()
+            self.frames.append(np.asarray(img.reshape(img.shape[-3:]).cpu(), dtype=np.uint8))
+
+    def finish(self) -> None:
+        if not self.frames:
+            self.frames = None
+            return
+        import imageio.v2 as imageio
+
+        self.dir.mkdir(parents=True, exist_ok=True)
+        path = self.dir / f"{self.env.spec_task.env_id}_{self.seed:08d}.mp4"
+        tmp = path.with_name(f".{path.name}.tmp.mp4")
+        imageio.mimsave(tmp, self.frames, fps=10, macro_block_size=1)
+        os.replace(tmp, path)
+        self.frames = None
 
 
 def make_keyframe_env(task: str, **kwargs) -> ManiSkillKeyframeEnv:

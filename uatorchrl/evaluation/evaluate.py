@@ -39,6 +39,7 @@ from uatorchrl.evaluation.store import (
     sha256_file,
     write_run_file,
 )
+from uatorchrl.loggers import check_logger, make_logger
 
 __all__ = ["evaluate", "resolve"]
 
@@ -102,6 +103,8 @@ def resolve(cfg: EvaluateConfig) -> dict[str, Any]:
         raise ConfigError(f"collector.backend must be local or ray, got {cfg.collector.backend!r}")
     if cfg.cameras != "default":
         raise ConfigError(f"cameras must be 'default', got {cfg.cameras!r}")
+    if cfg.logger is not None:
+        check_logger(cfg.logger)  # a missing package fails before hours of episodes
     if cfg.video < 0:
         raise ConfigError(f"video must be >= 0 (episodes per task and strategy), got {cfg.video}")
     selector = dataclasses.asdict(cfg.selector)
@@ -232,12 +235,20 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
                 log.write(row)
                 rows.append(row)
 
+            # the first `video` seeds of the run are filmed (those still to run)
+            filmed = [x for x in run["seeds"][: run["video"]] if x in pending]
+            env_kwargs = (
+                {"video_dir": str(out / "videos" / strategy), "video_seeds": filmed}
+                if filmed
+                else {}
+            )
             run_episodes(
                 task,
                 policy,
                 pending,
                 workers=int(run["workers"]),
                 max_keyframes=run["max_keyframes"],
+                env_kwargs=env_kwargs,
                 on_episode=record,
                 progress=bar,
                 **backend,
@@ -249,4 +260,19 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
     finally:
         bar.close()
         log.close()
-    return summarise(run, rows, out)
+    result = summarise(run, rows, out)
+    if run["logger"]:
+        log_results(result, make_logger(run["logger"], out, exp_name="evaluation"))
+    return result
+
+
+def log_results(result: dict[str, Any], logger) -> None:
+    """Success per task and strategy (and the averages) as scalars of a torchrl logger; the
+    step is the number of episodes behind each value."""
+    for task, per_strategy in result["per_task"].items():
+        for strategy, row in per_strategy.items():
+            if row["episodes"]:
+                logger.log_scalar(f"success/{task}/{strategy}", row["success"], row["episodes"])
+    for strategy, row in result["average"].items():
+        if row["episodes"]:
+            logger.log_scalar(f"success/average/{strategy}", row["success"], row["episodes"])

@@ -34,7 +34,7 @@ from uatorchrl.evaluation.stats import mcnemar_exact, paired_bootstrap, success_
 from uatorchrl.evaluation.store import current_rows
 from uatorchrl.machine import cpu_model, machine_summary
 
-__all__ = ["markdown_table", "summarise"]
+__all__ = ["markdown_table", "summarise", "video_links"]
 
 
 def summarise(run: dict[str, Any], rows: list[dict[str, Any]], out: Path) -> dict[str, Any]:
@@ -146,7 +146,9 @@ def summarise(run: dict[str, Any], rows: list[dict[str, Any]], out: Path) -> dic
                     "",
                 ]
             )
-    (out / "results.md").write_text(markdown_table(run, table, average, comparisons))
+    (out / "results.md").write_text(
+        markdown_table(run, table, average, comparisons) + video_links(out)
+    )
     plot_table = {
         t: {s: (table[t][s]["success"], table[t][s]["se"]) for s in run["strategies"]}
         for t in run["tasks"]
@@ -192,6 +194,16 @@ def markdown_table(run, table, average, comparisons) -> str:
             f"{c['mcnemar']['p_value']:.3g} ({c['mcnemar']['a_only']} won / "
             f"{c['mcnemar']['b_only']} lost)."
         )
+    return "\n".join(lines) + "\n"
+
+
+def video_links(out: Path) -> str:
+    """A markdown list linking the rollout videos under ``<out>/videos/<strategy>/`` (if any)."""
+    videos = sorted(Path(out).glob("videos/*/*.mp4"))
+    if not videos:
+        return ""
+    lines = ["", "Rollout videos (ManiSkill's render camera):", ""]
+    lines += [f"- [{p.parent.name} {p.stem}]({p.relative_to(out).as_posix()})" for p in videos]
     return "\n".join(lines) + "\n"
 
 

@@ -280,6 +280,11 @@ class VoxelActor(TensorDictModuleBase):
             nn.GELU(),
             nn.Linear(cfg.head_hidden, 3 * r + 4),
         )
+        # Conv3d weights channels-last: oneDNN then runs the V^3 convs without reordering to
+        # and from its blocked layout; measured side by side (benchmarks/actor.py, "cpu" config,
+        # batch 8, bf16, 1 thread) a training step took 1.6x less time than with contiguous
+        # weights. The activations follow the weights' layout.
+        self.to(memory_format=torch.channels_last_3d)
 
     @classmethod
     def from_config(
