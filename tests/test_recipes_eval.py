@@ -160,12 +160,29 @@ def test_evaluate_two_collector_workers(tiny_checkpoint, tmp_path):
         "episodes=3",
         "collector.max_keyframes=1",
         "collector.workers=2",
+        "video=1",
+        "logger=csv",
         "progress=false",
         f"out={out}",
     ]
     assert run("evaluate", args) == 0
     rows = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
     assert sorted(r["seed"] for r in rows) == [2_000_000, 2_000_001, 2_000_002]
+    # video=1: the first seed is filmed (inside a collector worker) and linked from the report
+    videos = sorted((out / "videos").rglob("*.mp4"))
+    assert [v.relative_to(out).as_posix() for v in videos] == [
+        f"videos/greedy/{TASK}_02000000.mp4"
+    ]
+    import imageio.v2 as imageio
+
+    frames = imageio.get_reader(videos[0]).count_frames()
+    assert frames >= 2  # the reset frame and the keyframe's
+    assert f"(videos/greedy/{TASK}_02000000.mp4)" in (out / "results.md").read_text()
+    # logger=csv: the success table also goes to a torchrl logger
+    logged = out / "evaluation" / "scalars" / "success" / TASK / "greedy.csv"
+    rate = json.loads((out / "results.json").read_text())["per_task"][TASK]["greedy"]["success"]
+    step, value = logged.read_text().strip().split(",")
+    assert (int(float(step)), float(value)) == (3, rate)
 
 
 def test_selector_file_and_explicit_overrides(tiny_checkpoint, tmp_path):
