@@ -350,3 +350,14 @@ def test_cosine_schedule_hand_values():
     assert learning_rate(54, 2.0, "cosine", 4, 104) == pytest.approx(1.0)  # half-way
     assert learning_rate(104, 2.0, "cosine", 4, 104) == pytest.approx(0.0, abs=1e-12)
     assert learning_rate(50, 2.0, "constant", 4, 104) == 2.0
+
+
+def test_time_limit_stops_checkpointed_and_resumes(demo_root, tmp_path):
+    out = tmp_path / "limited"
+    res = train(_cfg(demo_root, out, "steps=4", "time_limit_minutes=0"))
+    assert res["step"] == 0 and (out / "checkpoint.pt").exists()
+    assert torch.load(out / "policy.pt", weights_only=False)["metadata"]["of_steps"] == 4
+    res = train(_cfg(demo_root, out, "steps=2", "resume=true", "snapshots=[0.5]"))
+    assert res["step"] == 2
+    assert [p.name for p in res["snapshots"]] == ["policy_step1.pt"]
+    assert torch.load(out / "policy_step1.pt", weights_only=False)["metadata"]["steps"] == 1

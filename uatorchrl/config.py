@@ -198,6 +198,9 @@ class TrainConfig:
     )
     out: str = _help("run directory", "runs/default")
     resume: bool = _help("continue from <out>/checkpoint.pt", False)
+    time_limit_minutes: float | None = _help(
+        "stop (checkpointed, resumable) after this many minutes of this run; null: no limit", None
+    )
     bf16: bool = _help("bfloat16 autocast for the forward pass", False)
     augment: bool = _help("SE(3) augmentation (PerAct's)", True)
     seed: int = _help("random seed", 0)

@@ -149,6 +149,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     Returns:
         ``{"step", "checkpoint", "policy", "snapshots", "val"}``: the final step, the
         checkpoint and policy paths, the exported snapshots and the last validation metrics.
+        With ``time_limit_minutes``, a run can stop before ``steps``: its policy then holds the
+        weights of the step it stopped at (``metadata["steps"] < metadata["of_steps"]``).
 
     Raises:
         CheckpointError: a checkpoint exists in ``out`` and ``resume`` is false, or it is
@@ -279,8 +281,17 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     val_metrics: dict[str, float] = {}
     exported: list[Path] = []
     bar = tqdm(total=cfg.steps, initial=step, disable=not cfg.progress, desc="train")
+    deadline = None if cfg.time_limit_minutes is None else t_start + 60 * cfg.time_limit_minutes
     actor.train()
     while step < cfg.steps:
+        if deadline is not None and time.perf_counter() >= deadline:
+            # out of time: validate and checkpoint here; resume=true continues the same run
+            if val_kf is not None:
+                val_metrics = validate(actor, val_kf, voxelizer, model_cfg, cfg)
+                for k, v in val_metrics.items():
+                    logger.log_scalar(f"val/{k}", v, step)
+            save()
+            break
         idx = torch.randint(n_train, (cfg.batch,), generator=gen)
         td, labels = prepare_batch(
             train_kf[idx],
