@@ -86,13 +86,10 @@ def test_missing_directory_is_a_clear_error(tmp_path):
 
 
 # ---------------------------------------------------------------------- simulation
-@pytest.fixture(scope="module")
-def env():
-    from uatorchrl.envs.keyframe_env import ManiSkillKeyframeEnv
-
-    e = ManiSkillKeyframeEnv(TASK)
-    yield e
-    e.close()
+@pytest.fixture(scope="session")
+def env(pickcube_env):
+    """The session's PickCube-v1 keyframe env (tests/conftest.py)."""
+    return pickcube_env
 
 
 @pytest.fixture(scope="module")

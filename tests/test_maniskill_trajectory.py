@@ -115,14 +115,10 @@ def test_bad_files_are_clear_errors(tmp_path):
 
 
 # ---------------------------------------------------------------------- simulation
-@pytest.fixture(scope="module")
-def env():
-    from uatorchrl.envs.keyframe_env import ManiSkillKeyframeEnv
-
-    torch.set_num_threads(1)
-    e = ManiSkillKeyframeEnv(TASK)
-    yield e
-    e.close()
+@pytest.fixture(scope="session")
+def env(pickcube_env):
+    """The session's PickCube-v1 keyframe env (tests/conftest.py)."""
+    return pickcube_env
 
 
 @pytest.fixture(scope="module")

@@ -170,9 +170,7 @@ def test_evaluate_two_collector_workers(tiny_checkpoint, tmp_path):
     assert sorted(r["seed"] for r in rows) == [2_000_000, 2_000_001, 2_000_002]
     # video=1: the first seed is filmed (inside a collector worker) and linked from the report
     videos = sorted((out / "videos").rglob("*.mp4"))
-    assert [v.relative_to(out).as_posix() for v in videos] == [
-        f"videos/greedy/{TASK}_02000000.mp4"
-    ]
+    assert [v.relative_to(out).as_posix() for v in videos] == [f"videos/greedy/{TASK}_02000000.mp4"]
     import imageio.v2 as imageio
 
     frames = imageio.get_reader(videos[0]).count_frames()

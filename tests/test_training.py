@@ -220,17 +220,12 @@ def test_augmentation_is_seeded():
 
 # ---------------------------------------------------------------------- real demos
 @pytest.fixture(scope="module")
-def demo_root(tmp_path_factory):
-    """2 real expert episodes of the train split."""
+def demo_root(tmp_path_factory, pickcube_env):
+    """2 real expert episodes of the train split (recorded with the session's PickCube env)."""
     from uatorchrl.data.demos import generate_demos
-    from uatorchrl.envs.keyframe_env import ManiSkillKeyframeEnv
 
     root = tmp_path_factory.mktemp("demos")
-    env = ManiSkillKeyframeEnv(TASK)
-    try:
-        generate_demos(root, TASK, SPLIT, 2, env=env, progress=False)
-    finally:
-        env.close()
+    generate_demos(root, TASK, SPLIT, 2, env=pickcube_env, progress=False)
     return root
 
 

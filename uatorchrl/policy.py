@@ -70,7 +70,7 @@ def make_policy(
         if scaler is None:
             raise ValueError(
                 "strategy 'ua-calibrated' needs the fitted temperatures: pass scaler="
-                "TemperatureScaler.load('<temperatures.json>') (recipes/calibrate.py writes it)"
+                "TemperatureScaler.load('<temperatures.json>') (`uatorchrl calibrate` writes it)"
             )
         scaler.strict = True
         modules.append(scaler)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import itertools
 import json
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +36,7 @@ from uatorchrl.errors import ConfigError
 from uatorchrl.heads import unflatten_translation_index
 from uatorchrl.modules.selector import select_voxel
 
-__all__ = ["candidates", "hits", "sweep"]
+__all__ = ["candidates", "choose", "hits", "sweep"]
 
 
 def candidates(cfg: SweepConfig) -> list[dict[str, Any]]:
@@ -48,6 +49,31 @@ def candidates(cfg: SweepConfig) -> list[dict[str, Any]]:
         for s in cfg.search_sizes:
             out.append({"method": "sparse", "tau": t, "distance": d, "search_size": s})
     return out
+
+
+def choose(
+    cands: Sequence[dict[str, Any]], per_task: Mapping[str, Sequence[float]]
+) -> tuple[int, list[float]]:
+    """The winning candidate: the best mean held-out hit rate over tasks (weighted equally).
+
+    Args:
+        cands: :func:`candidates`' list; index 0 (greedy, the reference) never wins.
+        per_task: task -> hit rate of every candidate, in ``cands``' order.
+
+    Returns:
+        ``(index of the winner, every candidate's mean hit rate)``. Rates equal to 6 decimals tie;
+        ties go to the smaller tau, then to the earlier candidate (exact before sparse).
+
+    Examples:
+        >>> cands = [{"tau": None}, {"tau": 3.0}, {"tau": 1.5}, {"tau": 5.0}]
+        >>> choose(cands, {"a": [0.5, 0.75, 0.75, 0.5], "b": [0.5, 0.5, 0.5, 0.5]})  # a tie
+        (2, [0.5, 0.625, 0.625, 0.5])
+    """
+    tasks = list(per_task)
+    mean = [float(np.mean([per_task[t][i] for t in tasks])) for i in range(len(cands))]
+    # ties (equal to 6 decimals) go to the smaller tau, then to exact over sparse
+    order = sorted(range(1, len(cands)), key=lambda i: (-round(mean[i], 6), cands[i]["tau"], i))
+    return order[0], mean
 
 
 def _folds(seeds: list[int], k: int) -> list[list[int]]:
@@ -113,10 +139,7 @@ def sweep(cfg: SweepConfig) -> dict[str, Any]:
             f"{task}: greedy hit rate {per_task[task][0][0]:.3f}; best {_name(cands[best_i])} "
             f"{per_task[task][best_i][0]:.3f}"
         )
-    mean = [float(np.mean([per_task[t][i][0] for t in tasks])) for i in range(len(cands))]
-    # ties (within one keyframe's worth) go to the smaller tau, then to exact over sparse
-    order = sorted(range(1, len(cands)), key=lambda i: (-round(mean[i], 6), cands[i]["tau"], i))
-    best = order[0]
+    best, mean = choose(cands, {t: [r[0] for r in per_task[t]] for t in tasks})
     rows = [
         {**c, "hit_rate": mean[i], "per_task": {t: per_task[t][i][0] for t in tasks}}
         for i, c in enumerate(cands)

@@ -211,9 +211,6 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
     log = EpisodeLog(out / EPISODES_FILE)
     bar = tqdm(total=n_all, initial=n_all - n_todo, disable=not run["progress"], desc="episodes")
     sel_kwargs = {"search_size": run["search_size"]} if run["search_size"] else {}
-    backend = {}
-    if run["backend"] != "local":
-        backend = {"backend": run["backend"], "ray_address": run["ray_address"]}
     try:
         for (task, strategy), pending in todo.items():
             if not pending:
@@ -251,7 +248,8 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
                 env_kwargs=env_kwargs,
                 on_episode=record,
                 progress=bar,
-                **backend,
+                backend=run["backend"],
+                ray_address=run["ray_address"],
             )
             bar.write(
                 f"{task} {strategy}: {len(pending)} episodes in {time.perf_counter() - t0:.0f} s"

@@ -1,9 +1,10 @@
 """The evaluation's report: success per task and strategy, paired comparisons, table and figure.
 
 :func:`summarise` turns the episode rows of one run (:func:`~uatorchrl.evaluation.store.current_rows`)
-into ``results.json``, ``results.csv``, ``results.md`` (success ± SE per task and strategy, the
-equal-weight average over tasks, each strategy minus greedy with a stratified paired-bootstrap
-95 % CI and McNemar's exact p) and ``figure2.png`` under ``out``.
+into ``results.json``, ``results.csv``, ``results.md`` (success ± SE and a Wilson 95 % score
+interval per task and strategy, the equal-weight average over tasks ± its SE, each strategy minus
+greedy with a stratified paired-bootstrap 95 % CI and McNemar's exact p) and ``figure2.png``
+under ``out``.
 
 Examples:
     >>> import tempfile
@@ -17,6 +18,8 @@ Examples:
     >>> res = summarise(run, rows, Path(tempfile.mkdtemp()))
     >>> res["per_task"]["PickCube-v1"]["greedy"]["success"], res["average"]["greedy"]["episodes"]
     (0.5, 2)
+    >>> [round(res["per_task"]["PickCube-v1"]["greedy"][k], 4) for k in ("ci_low", "ci_high")]
+    [0.0945, 0.9055]
 """
 
 from __future__ import annotations
@@ -30,7 +33,12 @@ from typing import Any
 import numpy as np
 
 from uatorchrl.evaluation.plots import plot_success_bars
-from uatorchrl.evaluation.stats import mcnemar_exact, paired_bootstrap, success_rate
+from uatorchrl.evaluation.stats import (
+    mcnemar_exact,
+    paired_bootstrap,
+    success_rate,
+    wilson_interval,
+)
 from uatorchrl.evaluation.store import current_rows
 from uatorchrl.machine import cpu_model, machine_summary
 
@@ -49,10 +57,13 @@ def summarise(run: dict[str, Any], rows: list[dict[str, Any]], out: Path) -> dic
             eps = by.get((task, s), {})
             succ = [int(e["success"]) for e in eps.values()]
             p, se = success_rate(succ)
+            lo, hi = wilson_interval(sum(succ), len(succ))
             kfs = [e["keyframes"] for e in eps.values()]
             table[task][s] = {
                 "success": p,
                 "se": se,
+                "ci_low": lo,  # Wilson 95 % score interval (not 0-wide at 0 % or 100 %)
+                "ci_high": hi,
                 "episodes": len(succ),
                 "keyframes": int(sum(kfs)),
                 "mean_keyframes": float(np.mean(kfs)) if kfs else float("nan"),
@@ -116,6 +127,8 @@ def summarise(run: dict[str, Any], rows: list[dict[str, Any]], out: Path) -> dic
                 "mean_keyframes",
                 "planning_failures",
                 "changed_keyframes",
+                "ci_low",
+                "ci_high",
             ]
         )
         for task in run["tasks"]:
@@ -131,6 +144,8 @@ def summarise(run: dict[str, Any], rows: list[dict[str, Any]], out: Path) -> dic
                         e["mean_keyframes"],
                         e["planning_failures"],
                         e["changed_keyframes"],
+                        e["ci_low"],
+                        e["ci_high"],
                     ]
                 )
         for s in run["strategies"]:
@@ -141,6 +156,8 @@ def summarise(run: dict[str, Any], rows: list[dict[str, Any]], out: Path) -> dic
                     average[s]["episodes"],
                     average[s]["success"],
                     average[s]["se"],
+                    "",
+                    "",
                     "",
                     "",
                     "",
@@ -167,23 +184,26 @@ def summarise(run: dict[str, Any], rows: list[dict[str, Any]], out: Path) -> dic
 
 
 def markdown_table(run, table, average, comparisons) -> str:
-    """The results as a markdown table (success % ± SE) plus the paired comparisons."""
+    """The results as a markdown table (success % ± SE [Wilson 95 % CI]) plus the paired
+    comparisons."""
     s_list = run["strategies"]
     lines = [
         "| task | " + " | ".join(s_list) + " | episodes |",
         "|---|" + "---:|" * (len(s_list) + 1),
     ]
     for task in run["tasks"]:
-        cells = [
-            f"{100 * table[task][s]['success']:.1f} ± {100 * table[task][s]['se']:.1f}"
-            for s in s_list
-        ]
+        cells = [_cell(table[task][s]) for s in s_list]
         n = min(table[task][s]["episodes"] for s in s_list)
         lines.append(f"| {task} | " + " | ".join(cells) + f" | {n} |")
     cells = [
         f"**{100 * average[s]['success']:.1f} ± {100 * average[s]['se']:.1f}**" for s in s_list
     ]
     lines.append("| **average** | " + " | ".join(cells) + " | |")
+    lines.append("")
+    lines.append(
+        "Success % ± standard error [Wilson 95 % score interval] over the episodes of each task; "
+        "the average weights tasks equally (± the SE of that mean)."
+    )
     for name, c in comparisons.items():
         o = c["overall"]
         lines.append("")
@@ -195,6 +215,14 @@ def markdown_table(run, table, average, comparisons) -> str:
             f"{c['mcnemar']['b_only']} lost)."
         )
     return "\n".join(lines) + "\n"
+
+
+def _cell(e: dict[str, Any]) -> str:
+    """``"80.0 ± 8.9 [58.4, 91.9]"``: success %, its SE and the Wilson interval."""
+    return (
+        f"{100 * e['success']:.1f} ± {100 * e['se']:.1f} "
+        f"[{100 * e['ci_low']:.1f}, {100 * e['ci_high']:.1f}]"
+    )
 
 
 def video_links(out: Path) -> str:

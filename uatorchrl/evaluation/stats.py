@@ -1,4 +1,4 @@
-"""Success rates with standard errors, and paired comparisons of two strategies.
+"""Success rates with standard errors and Wilson intervals, and paired comparisons of strategies.
 
 Every strategy meets the same held-out seeds, so two strategies are compared *paired*: per
 seed, the difference of their 0/1 outcomes. :func:`paired_bootstrap` resamples seeds within each
@@ -9,6 +9,8 @@ Examples:
     >>> import numpy as np
     >>> success_rate([1, 0, 1, 0])
     (0.5, 0.25)
+    >>> [round(v, 4) for v in wilson_interval(16, 20)]  # 80 % of 20: SE 8.9 points
+    [0.584, 0.9193]
     >>> a = {"t": np.array([1, 1, 0, 1, 0, 1])}
     >>> b = {"t": np.array([0, 1, 0, 0, 0, 1])}
     >>> res = paired_bootstrap(a, b, n_boot=2000, seed=0)
@@ -24,7 +26,10 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["mcnemar_exact", "paired_bootstrap", "success_rate"]
+__all__ = ["mcnemar_exact", "paired_bootstrap", "success_rate", "wilson_interval"]
+
+Z_95 = 1.959963984540054
+"""The standard normal's 97.5 % quantile: a two-sided 95 % interval."""
 
 
 def success_rate(outcomes: Sequence[float] | np.ndarray) -> tuple[float, float]:
@@ -37,6 +42,44 @@ def success_rate(outcomes: Sequence[float] | np.ndarray) -> tuple[float, float]:
         return float("nan"), float("nan")
     p = float(x.mean())
     return p, float(np.sqrt(p * (1.0 - p) / x.size))
+
+
+def wilson_interval(successes: int, n: int, z: float = Z_95) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (95 % for the default ``z``).
+
+    Unlike the Wald interval ``p +- z SE`` it stays inside ``[0, 1]`` and does not collapse to a
+    point when every episode succeeds or fails::
+
+        centre = (p + z^2 / (2n)) / (1 + z^2 / n)
+        half   = z sqrt(p (1 - p) / n + z^2 / (4 n^2)) / (1 + z^2 / n)
+
+    Args:
+        successes: successful episodes, ``0 <= successes <= n``.
+        n: episodes; ``(nan, nan)`` for ``n == 0``.
+        z: the normal quantile of the interval's two-sided coverage.
+
+    Returns:
+        ``(low, high)``; ``low`` is exactly 0 for no successes and ``high`` exactly 1 for all.
+
+    Examples:
+        >>> lo, hi = wilson_interval(0, 10)  # no successes: still a width of 28 points
+        >>> lo, round(hi, 4)
+        (0.0, 0.2775)
+        >>> wilson_interval(0, 0)
+        (nan, nan)
+    """
+    if not 0 <= successes <= n:
+        raise ValueError(f"need 0 <= successes <= n, got {successes} of {n}")
+    if n == 0:
+        return float("nan"), float("nan")
+    p = successes / n
+    z2 = z * z
+    denom = 1.0 + z2 / n
+    centre = (p + z2 / (2 * n)) / denom
+    half = z * np.sqrt(p * (1.0 - p) / n + z2 / (4 * n * n)) / denom
+    lo = 0.0 if successes == 0 else max(0.0, float(centre - half))
+    hi = 1.0 if successes == n else min(1.0, float(centre + half))
+    return lo, hi
 
 
 def paired_bootstrap(

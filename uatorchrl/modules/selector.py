@@ -59,6 +59,7 @@ _BLOCK_COST_NS = 25_000
 _VOXEL_COST_NS = 22
 _SLAB = 8  # rows per slab of the dense kernel (cache-sized operands)
 _SEED_BLOCKS = 8  # blocks scored first to raise the lower bound before pruning
+_FLOOR_ALPHA = math.exp(-59.0)  # below this alpha, probabilities()' floor (e**-60) matters
 
 
 # --------------------------------------------------------------------------------------
@@ -454,7 +455,14 @@ def _select_sparse_one(
     greedy = _greedy(logits)
     p = probabilities(logits).reshape(-1)
     alpha = 1.0 / p.numel() if alpha is None else alpha
-    kept = _kept_actions(p, alpha, top_k)
+    p_keep = p
+    if alpha < _FLOOR_ALPHA:
+        # probabilities() floors exp at e**-60, so a masked (-inf) voxel would pass p > alpha
+        # here and shift the centre; decide A' on unfloored float64 probabilities instead.
+        x = logits.reshape(-1).double()
+        p_keep = (x - x.max()).exp_()
+        p_keep /= p_keep.sum()
+    kept = _kept_actions(p_keep, alpha, top_k)
     if len(kept) == 0:  # nothing above alpha: no neighbourhood information, act greedily
         return greedy, 0.0, greedy
     kept_idx = unflatten_translation_index(kept, shape)
@@ -521,7 +529,8 @@ def select_voxel(
         search_size: Algorithm 2's box side ``D`` (>= 1): voxels within ``D / 2`` of the centre
             on every axis, clipped to the grid.
         search_step: Algorithm 2's sampling step inside the box (the released code uses 2).
-        alpha: Algorithm 2's probability threshold; ``None`` means ``1 / |A|``.
+        alpha: Algorithm 2's probability threshold; ``None`` means ``1 / |A|``. Masked voxels
+            (logit ``-inf``, ``p = 0``) are never kept, even with ``alpha = 0``.
         top_k: Algorithm 2 keeps at most this many actions above ``alpha``.
         center: Algorithm 2's centre: ``"mean"`` of the kept voxels (the paper) or ``"trunc"``
             (the mean truncated to integers, as the released code).

@@ -1,0 +1,44 @@
+"""Shared test set-up: simulation fixtures and the ``sim`` marker.
+
+Every test that builds a ManiSkill env (directly or through a fixture below) is marked ``sim``,
+so ``pytest -m "not sim"`` runs the fast numerical suite alone (about a minute on 2 cores).
+Tests that build an env inside their body carry ``@pytest.mark.sim`` themselves; tests that get
+one through a fixture are marked here, from :data:`SIM_FIXTURES`.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+SIM_FIXTURES = frozenset(
+    {
+        "pickcube_env",
+        "env",
+        "demo_root",
+        "calib_demos",
+        "maniskill_file",
+        "imported",
+        "cluster",
+        "expert_actions",
+    }
+)
+"""Fixture names that stand for a ManiSkill simulation (the tests that use them are ``sim``)."""
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if SIM_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.sim)
+
+
+@pytest.fixture(scope="session")
+def pickcube_env():
+    """One PickCube-v1 keyframe env for the whole session (an env costs ~5 s to build; the
+    first in a process also starts Vulkan). Tests reset it with explicit episode seeds."""
+    from uatorchrl.envs.keyframe_env import ManiSkillKeyframeEnv
+
+    torch.set_num_threads(1)  # torch's threads compete with the software renderer
+    env = ManiSkillKeyframeEnv("PickCube-v1")
+    yield env
+    env.close()

@@ -1,0 +1,193 @@
+"""Distributed evaluation on Ray (``run_episodes(backend="ray")``): the same per-seed outcomes as
+the local collector, and loud failures instead of partial results.
+
+A local two-CPU Ray cluster runs the remote collectors. The policy makes the three seeds end
+three different ways (expert replay: success; a pose inside the table: every keyframe a planning
+failure; staying put: truncated without failures), so equal tables mean each worker really
+played its own seeds.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+import pytest
+import torch
+from torch import nn
+
+ray = pytest.importorskip("ray", reason='ray is not installed: pip install -e ".[ray]"')
+
+from uatorchrl.data.recorder import record_expert_episode  # noqa: E402
+from uatorchrl.envs.keyframe_env import ManiSkillKeyframeEnv  # noqa: E402
+from uatorchrl.errors import ConfigError, UatorchrlError  # noqa: E402
+from uatorchrl.evaluation.rollout import EvaluationError, run_episodes  # noqa: E402
+
+TASK = "PickCube-v1"
+EXPERT, UNREACHABLE, STAY, DIE = 0, 7, 9, 11  # episode seeds
+
+# The workers cannot import this test module: ship its classes by value.
+ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+
+
+class SeedScriptedPolicy(nn.Module):
+    """A TensorDict policy whose outcome depends on the episode seed.
+
+    Seeds in ``expert`` replay those keyframe actions; seeds in ``unreachable`` aim 4 cm inside
+    the table with collision-aware planning (no plan: a planning failure per keyframe); other
+    seeds stay at the current TCP pose. On ``die_on`` the worker process exits (a killed actor,
+    as when a node is lost); on ``raise_on`` the policy raises.
+    """
+
+    def __init__(self, expert=None, unreachable=(), die_on=None, raise_on=None):
+        super().__init__()
+        self.expert = {int(k): v for k, v in (expert or {}).items()}
+        self.unreachable = {int(s) for s in unreachable}
+        self.die_on = die_on
+        self.raise_on = raise_on
+
+    def forward(self, td):
+        seed = int(td["episode_seed"].reshape(-1)[0])
+        t = int(td["keyframe"].reshape(-1)[0])
+        tcp = td["observation", "tcp_pose"].reshape(-1)
+        if seed == self.die_on:
+            os._exit(1)
+        if seed == self.raise_on:
+            raise RuntimeError(f"policy failure on seed {seed}")
+        if seed in self.expert and t < len(self.expert[seed]):
+            action = self.expert[seed][t]
+        elif seed in self.unreachable:
+            action = torch.tensor([0.05, 0.0, -0.04, *tcp[3:].tolist(), 1.0, 0.0])
+        else:
+            action = torch.cat([tcp, torch.tensor([1.0, 1.0])])
+        td.set("action", action.to(torch.float32).reshape(*td.batch_size, -1))
+        return td
+
+
+def _table(results):
+    return {
+        r["seed"]: (r["success"], r["keyframes"], r["planning_failures"], r["truncated"])
+        for r in results
+    }
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    if ray.is_initialized():
+        ray.shutdown()
+    ray.init(num_cpus=2, include_dashboard=False)
+    yield
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def expert_actions():
+    torch.set_num_threads(1)
+    env = ManiSkillKeyframeEnv(TASK)
+    try:
+        ep = record_expert_episode(env, EXPERT)
+    finally:
+        env.close()
+    assert ep.success
+    return torch.stack([k["action"] for k in ep.keyframes])
+
+
+@pytest.mark.sim
+def test_ray_gives_the_local_per_seed_outcomes(cluster, expert_actions):
+    k = len(expert_actions)
+    policy = SeedScriptedPolicy({EXPERT: expert_actions}, unreachable=[UNREACHABLE])
+    seeds = [EXPERT, UNREACHABLE, STAY]
+    local = _table(run_episodes(TASK, policy, seeds, max_keyframes=k))
+    # three different outcomes, so a worker playing the wrong seed would show
+    assert local == {
+        EXPERT: (True, k, 0, False),
+        UNREACHABLE: (False, k, k, True),
+        STAY: (False, k, 0, True),
+    }
+    for workers in (1, 2):
+        seen = []
+        res = run_episodes(
+            TASK,
+            policy,
+            seeds,
+            workers=workers,
+            max_keyframes=k,
+            backend="ray",
+            on_episode=seen.append,
+        )
+        assert _table(res) == local, f"{workers} Ray worker(s)"
+        assert len(res) == len(seeds) and seen == res
+        assert all(r["task"] == TASK for r in res)
+
+
+@pytest.mark.sim
+def test_a_killed_worker_raises_with_the_missing_seeds(cluster):
+    seen = []
+    with pytest.raises(EvaluationError, match="failed or was lost") as info:
+        run_episodes(
+            TASK,
+            SeedScriptedPolicy(die_on=DIE),
+            [STAY, DIE],
+            max_keyframes=1,
+            backend="ray",
+            on_episode=seen.append,
+        )
+    err = info.value
+    assert isinstance(err, UatorchrlError)
+    assert err.task == TASK and err.missing == [DIE]
+    assert TASK in str(err) and f"[{DIE}]" in str(err) and "ActorDiedError" in str(err)
+    assert [r["seed"] for r in seen] == [STAY]  # what finished before the loss stands
+
+
+@pytest.mark.sim
+def test_a_policy_error_in_a_worker_raises(cluster):
+    with pytest.raises(EvaluationError, match="RuntimeError: policy failure on seed 11") as info:
+        run_episodes(
+            TASK,
+            SeedScriptedPolicy(raise_on=DIE),
+            [STAY, DIE],
+            max_keyframes=1,
+            backend="ray",
+        )
+    assert info.value.missing == [DIE]
+
+
+@pytest.mark.sim
+def test_an_env_that_cannot_be_built_remotely_raises(cluster):
+    with pytest.raises(EvaluationError, match="could not start.*no_such_arg") as info:
+        run_episodes(
+            TASK,
+            SeedScriptedPolicy(),
+            [STAY, DIE],
+            workers=2,
+            backend="ray",
+            env_kwargs={"no_such_arg": 1},  # raises inside the remote worker only
+        )
+    assert info.value.missing == [STAY, DIE]
+
+
+def test_more_workers_than_cluster_cpus_is_refused(cluster):
+    with pytest.raises(EvaluationError, match="need 3 CPUs but the Ray cluster has 2"):
+        run_episodes(TASK, SeedScriptedPolicy(), [1, 2, 3], workers=3, backend="ray")
+
+
+@pytest.mark.sim
+def test_a_collector_that_stops_early_raises():
+    # total_frames=1 ends the collector inside the first episode: no silent short table
+    with pytest.raises(EvaluationError, match=r"stopped after 1 frames.*\[3\]"):
+        run_episodes(
+            TASK,
+            SeedScriptedPolicy(),
+            [3],
+            max_keyframes=2,
+            collector_kwargs={"total_frames": 1},
+        )
+
+
+def test_missing_ray_and_unknown_backend(monkeypatch):
+    with pytest.raises(ConfigError, match="unknown backend 'dask'"):
+        run_episodes(TASK, SeedScriptedPolicy(), [1], backend="dask")
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
+    for kw in ({"backend": "ray"}, {"collector_kwargs": {"backend": "ray"}}):  # old configs
+        with pytest.raises(EvaluationError, match=r'pip install -e "\.\[ray\]"'):
+            run_episodes(TASK, SeedScriptedPolicy(), [1], **kw)
