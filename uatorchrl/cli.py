@@ -56,15 +56,10 @@ def run_demos(cfg: DemosConfig) -> None:
     import torch
 
     from uatorchrl.data.demos import generate_demos
-    from uatorchrl.envs.tasks import task_names
+    from uatorchrl.envs.tasks import resolve_tasks
 
     torch.set_num_threads(1)  # torch's threads compete with the software renderer
-    known = list(task_names())
-    tasks = known if list(cfg.tasks) == ["all"] else list(cfg.tasks)
-    unknown = [t for t in tasks if t not in known]
-    if unknown:
-        raise UatorchrlError(f"unknown task(s) {unknown}; the tasks are {known} (or tasks=[all])")
-    for task in tasks:
+    for task in resolve_tasks(cfg.tasks):
         summary = generate_demos(
             cfg.out,
             task,
@@ -123,16 +118,11 @@ def run_faithfulness(cfg: FaithfulnessConfig) -> None:
     import torch
 
     from uatorchrl.data.faithfulness import check_task, table
-    from uatorchrl.envs.tasks import task_names
+    from uatorchrl.envs.tasks import resolve_tasks
 
     torch.set_num_threads(1)  # torch threads compete with the software renderer
-    known = list(task_names())
-    tasks = known if list(cfg.tasks) == ["all"] else list(cfg.tasks)
-    unknown = [t for t in tasks if t not in known]
-    if unknown:
-        raise UatorchrlError(f"unknown task(s) {unknown}; the tasks are {known} (or tasks=[all])")
     rows, t0 = [], time.perf_counter()
-    for task in tasks:
+    for task in resolve_tasks(cfg.tasks):
         rows.append(check_task(task, cfg.episodes, cfg.seed_start, cfg.progress))
         print(table(rows[-1:]).splitlines()[-1], flush=True)
     text = (

@@ -41,7 +41,7 @@ from uatorchrl.checkpoint import (
 )
 from uatorchrl.config import TrainConfig
 from uatorchrl.data.demos import load_demos
-from uatorchrl.envs.tasks import task_names
+from uatorchrl.envs.tasks import resolve_tasks
 from uatorchrl.errors import ConfigError
 from uatorchrl.loggers import make_logger
 from uatorchrl.machine import machine_summary
@@ -68,17 +68,6 @@ def model_config(cfg: TrainConfig) -> VoxelActorConfig:
         return VoxelActorConfig.named(cfg.model.name, **cfg.model.overrides())
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"bad model config: {exc}") from exc
-
-
-def resolve_tasks(tasks: list[str]) -> list[str]:
-    """``["all"]`` -> every keyframe task; otherwise the names, checked against the registry."""
-    known = list(task_names())
-    if list(tasks) == ["all"]:
-        return known
-    bad = [t for t in tasks if t not in known]
-    if bad:
-        raise ConfigError(f"unknown task(s) {bad}; the tasks are {known} (or tasks=[all])")
-    return list(tasks)
 
 
 def snapshot_steps(fractions: list[float], steps: int) -> list[int]:

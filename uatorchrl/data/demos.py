@@ -52,7 +52,7 @@ from tensordict import LazyStackedTensorDict, TensorDict, TensorDictBase
 
 from uatorchrl.data.recorder import ExpertEpisode, record_expert_episode, replay_episode
 from uatorchrl.data.splits import SPLIT_SEED_BASE, check_split, split_seeds
-from uatorchrl.errors import UatorchrlError
+from uatorchrl.errors import ConfigError, UatorchrlError
 
 FORMAT_VERSION = 1
 """Version of the on-disk layout; :func:`load_episodes` refuses other versions."""
@@ -73,6 +73,11 @@ def generate_command(root: str | os.PathLike, task: str, split: str) -> str:
 
 class DemoGenerationError(UatorchrlError, RuntimeError):
     """Fewer successful expert episodes than asked for within the attempt limit."""
+
+
+class DemoDataError(UatorchrlError, ValueError):
+    """Demonstrations on disk that cannot be used or extended as asked: another format version,
+    or a split recorded with another env, task spec, schema or package versions."""
 
 
 class DemosNotFoundError(UatorchrlError, FileNotFoundError):
@@ -224,7 +229,7 @@ def load_manifest(root: str | os.PathLike) -> dict[str, Any]:
         manifest = json.load(f)
     version = manifest.get("format_version")
     if version != FORMAT_VERSION:
-        raise ValueError(
+        raise DemoDataError(
             f"{path} has demo format version {version}, this uatorchrl reads version "
             f"{FORMAT_VERSION}: regenerate the demonstrations into a new --out directory"
         )
@@ -432,7 +437,7 @@ class DemoWriter:
                 if changed:
                     problems.append(f"task spec {changed}")
             if problems:
-                raise ValueError(
+                raise DemoDataError(
                     f"cannot add episodes to {self.dir}: it holds episodes made differently ("
                     + "; ".join(problems)
                     + "). Generate into another --out directory or delete "
@@ -480,7 +485,7 @@ class DemoWriter:
             diff = sorted(
                 k for k in set(expected) | set(schema) if expected.get(k) != schema.get(k)
             )
-            raise ValueError(
+            raise DemoDataError(
                 f"episode {seed} of {self.dir} has other entries than the split's episodes "
                 f"(differing: {diff}; the env or recorder changed?). Generate into another "
                 f"--out directory or delete {self.dir} to start over."
@@ -660,7 +665,7 @@ def generate_demos(
     from tqdm.auto import tqdm
 
     if episodes < 0:
-        raise ValueError(f"episodes must be >= 0, got {episodes}")
+        raise ConfigError(f"episodes must be >= 0, got {episodes}")
     writer = DemoWriter(root, task, split, env_kwargs)
     max_attempts = default_max_attempts(episodes) if max_attempts is None else int(max_attempts)
     writer.clean_partial()
@@ -827,7 +832,7 @@ def load_episodes(
     schema = entry.get("schema") or episode_schema(episodes[0])
     odd = [s for s, ep in zip(seeds, episodes) if episode_schema(ep) != schema]
     if odd:
-        raise ValueError(
+        raise DemoDataError(
             f"{task}/{split} episodes {odd[:10]} in {split_dir} have other entries than the "
             f"split's ({schema}); they were made by another version of the env or recorder: "
             "delete them and re-run "

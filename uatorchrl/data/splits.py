@@ -17,6 +17,8 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 
+from uatorchrl.errors import ConfigError
+
 SPLITS: tuple[str, ...] = ("train", "calib", "test")
 """The split names, in order."""
 
@@ -34,14 +36,14 @@ def check_split(split: str) -> str:
     """Return ``split`` if it is a known split name.
 
     Raises:
-        ValueError: ``split`` is not one of :data:`SPLITS`.
+        ConfigError (a ValueError): ``split`` is not one of :data:`SPLITS`.
 
     Examples:
         >>> check_split("train")
         'train'
     """
     if split not in SPLIT_SEED_BASE:
-        raise ValueError(f"unknown split {split!r}: expected one of {', '.join(SPLITS)}")
+        raise ConfigError(f"unknown split {split!r}: expected one of {', '.join(SPLITS)}")
     return split
 
 
@@ -55,7 +57,7 @@ def split_seeds(split: str, start: int = 0, stop: int | None = None) -> Iterator
             seeds, effectively unbounded).
 
     Raises:
-        ValueError: unknown split, or offsets outside ``[0, SPLIT_SIZE]``.
+        ConfigError (a ValueError): unknown split, or offsets outside ``[0, SPLIT_SIZE]``.
 
     Examples:
         >>> list(split_seeds("test", start=5, stop=7))
@@ -64,7 +66,7 @@ def split_seeds(split: str, start: int = 0, stop: int | None = None) -> Iterator
     check_split(split)
     stop = SPLIT_SIZE if stop is None else stop
     if not 0 <= start <= SPLIT_SIZE or not 0 <= stop <= SPLIT_SIZE:
-        raise ValueError(
+        raise ConfigError(
             f"seed offsets must lie in [0, {SPLIT_SIZE}] (one split's range), got start={start}, "
             f"stop={stop}"
         )
@@ -85,6 +87,6 @@ def split_of_seed(seed: int) -> str:
     for name, base in SPLIT_SEED_BASE.items():
         if base <= seed < base + SPLIT_SIZE:
             return name
-    raise ValueError(
+    raise ConfigError(
         f"episode seed {seed} belongs to no split ({SPLIT_SEED_BASE}, {SPLIT_SIZE} each)"
     )

@@ -361,6 +361,29 @@ def task_names() -> tuple[str, ...]:
     return tuple(TASKS)
 
 
+def resolve_tasks(tasks) -> list[str]:
+    """``["all"]`` -> every registered task; otherwise the names, checked against the registry.
+
+    Raises:
+        ConfigError: an unknown name (the message lists the known ones).
+
+    Examples:
+        >>> resolve_tasks(["PickCube-v1"])
+        ['PickCube-v1']
+        >>> len(resolve_tasks(["all"])) == len(task_names())
+        True
+    """
+    from uatorchrl.errors import ConfigError
+
+    known = list(TASKS)
+    if list(tasks) == ["all"]:
+        return known
+    bad = [t for t in tasks if t not in TASKS]
+    if bad:
+        raise ConfigError(f"unknown task(s) {bad}; the tasks are {known} (or tasks=[all])")
+    return list(tasks)
+
+
 def get_task(name: str) -> TaskSpec:
     """Look a task up by its ManiSkill env id.
 
