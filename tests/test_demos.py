@@ -382,3 +382,28 @@ def test_replay_loaded_episode(demo_root, env):
     assert torch.allclose(
         rollout["observation", "tcp_pose"][0], ep["observation", "tcp_pose"][0], atol=1e-4
     )
+
+
+@pytest.mark.parametrize("voxels", [48, 100])
+def test_expert_keyframes_survive_encode_decode(demo_root, env, voxels):
+    # What the policy can execute is a voxel centre and bin-centre rotation: the experts'
+    # keyframes, quantised to the cpu config's 48^3 grid (PerAct's 100^3) and decoded back,
+    # must still solve the task, or no policy trained on these labels could.
+    from uatorchrl.modules.decoder import decode_action, encode_action
+
+    root, summary = demo_root
+    for seed, ep in zip(summary.kept, load_episodes(root, TASK, SPLIT)):
+        bounds = ep["observation", "scene_bounds"]
+        labels = encode_action(ep["action"], bounds, voxels)
+        decoded = decode_action(
+            labels["translation"],
+            labels["rotation"],
+            labels["gripper"],
+            labels["collision"],
+            bounds,
+            voxels,
+        )
+        voxel = float((bounds[0, 3:] - bounds[0, :3]).max()) / voxels
+        assert (decoded[:, :3] - ep["action"][:, :3]).abs().max() <= voxel / 2 + 1e-6
+        rollout = replay_episode(env, seed, decoded)
+        assert bool(rollout["next", "success"][-1]), f"seed {seed} fails after quantisation"
