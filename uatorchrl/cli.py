@@ -274,3 +274,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: unknown command {argv[0]!r}; the commands are {names}", file=sys.stderr)
         return 2
     return run(argv[0], argv[1:])
+
+
+if __name__ == "__main__":
+    sys.exit(main())

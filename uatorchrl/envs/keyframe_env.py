@@ -567,4 +567,27 @@ def make_keyframe_env(task: str, **kwargs) -> ManiSkillKeyframeEnv:
     torch's threads compete with the software renderer on small machines (measured on 2 cores:
     the renderer's point clouds slow down several-fold beside 2 busy torch threads)."""
     torch.set_num_threads(1)
+    _die_with_parent()
     return ManiSkillKeyframeEnv(task, **kwargs)
+
+
+def _die_with_parent() -> None:
+    """In a collector's worker process: ask Linux to SIGTERM this process when its parent dies.
+
+    A ``kill -9`` of an evaluation otherwise leaves its collector workers running on (two lived
+    ~45 s at 85 % CPU here); with this they end at once. A no-op where ``prctl`` does not exist,
+    and in the main process (it only matters in processes whose parent can vanish).
+    """
+    import multiprocessing
+
+    if multiprocessing.parent_process() is None or not os.path.exists("/proc/self"):
+        return
+    try:
+        import ctypes
+        import signal
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        pr_set_pdeathsig = 1
+        libc.prctl(pr_set_pdeathsig, signal.SIGTERM, 0, 0, 0)
+    except (OSError, AttributeError):
+        pass

@@ -1,0 +1,105 @@
+"""Resume, proven on a real run: an evaluation killed with SIGKILL after some episodes and
+started again gives the results of an uninterrupted run, and leaves no collector worker behind.
+
+Uses the shipped checkpoint (a trained policy, so episodes end in different ways) on PickCube-v1
+through a 2-worker ``MultiSyncCollector``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from uatorchrl.cli import run
+
+pytestmark = pytest.mark.sim
+
+REPO = Path(__file__).resolve().parents[1]
+ARGS = [
+    f"checkpoint={REPO / 'checkpoints' / 'policy.pt'}",
+    "selector_file=null",
+    "tasks=[PickCube-v1]",
+    "strategies=[greedy]",
+    "episodes=4",
+    "collector.workers=2",
+    "collector.max_keyframes=4",
+    "progress=false",
+]
+KEYS = ("task", "strategy", "seed", "success", "truncated", "keyframes", "planning_failures")
+
+
+def _rows(out: Path) -> list[dict]:
+    rows = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines() if x]
+    return sorted(({k: r[k] for k in KEYS} for r in rows), key=lambda r: r["seed"])
+
+
+def _children(pid: int) -> set[int]:
+    """Processes whose parent is ``pid`` (from /proc)."""
+    out = set()
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                out.add(int(d.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def test_killed_evaluation_resumes_to_the_uninterrupted_results(tmp_path):
+    straight = tmp_path / "straight"
+    assert run("evaluate", ARGS + [f"out={straight}"]) == 0
+    expected = _rows(straight)
+    assert len(expected) == 4
+
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "uatorchrl.cli", "evaluate", *ARGS, f"out={out}"],
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    log = out / "episodes.jsonl"
+    deadline = time.monotonic() + 600
+    workers: set[int] = set()
+    while time.monotonic() < deadline:
+        workers |= _children(proc.pid)
+        if log.is_file() and log.read_text().count("\n") >= 1:
+            break
+        assert proc.poll() is None, "the evaluation ended before it could be interrupted"
+        time.sleep(0.2)
+    else:
+        pytest.fail("no episode finished within 10 minutes")
+    workers |= _children(proc.pid)
+    done_before = log.read_text().count("\n")
+    os.kill(proc.pid, signal.SIGKILL)  # the parent only, as a crash or the OOM killer would
+    proc.wait()
+    assert 1 <= done_before < 4
+    assert len(workers) >= 2, f"expected the collector's worker processes, saw {workers}"
+    # its collector workers must not outlive it (they die with their parent)
+    t0 = time.monotonic()
+    while any(_alive(w) for w in workers) and time.monotonic() - t0 < 10:
+        time.sleep(0.2)
+    assert not [w for w in workers if _alive(w)], "collector workers outlived the killed parent"
+
+    assert run("evaluate", ARGS + [f"out={out}"]) == 0
+    assert _rows(out) == expected  # the same episodes, each once
+    res = json.loads((out / "results.json").read_text())
+    ref = json.loads((straight / "results.json").read_text())
+    assert res["per_task"] == ref["per_task"]
