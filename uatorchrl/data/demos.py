@@ -276,6 +276,36 @@ def _summarise(entry: dict[str, Any]) -> None:
     }
 
 
+def manifest_table(manifest: Mapping[str, Any]) -> str:
+    """The demonstrations of a manifest as a markdown table: per task and split, the episodes
+    kept, the seeds drawn to get them, expert failures, replay failures, keyframes per episode
+    and recording seconds per kept episode.
+
+    Examples:
+        >>> m = {"tasks": {"PickCube-v1": {"splits": {"train": {"summary": {
+        ...     "kept": 80, "seeds_tried": 81, "replay_failed": 0, "skipped": 1,
+        ...     "keyframes_per_episode": 3.0, "seconds_per_kept_episode": 1.7}}}}}}
+        >>> print(manifest_table(m).splitlines()[-1])
+        | PickCube-v1 | train | 80 | 81 | 1 | 0 | 3.0 | 1.7 |
+    """
+    lines = [
+        "| task | split | episodes kept | seeds drawn | expert failed | replay failed | "
+        "keyframes / episode | record s / kept episode |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for task, entry in manifest["tasks"].items():
+        for split, e in entry["splits"].items():
+            s = e["summary"]
+            replay = s.get("replay_failed", 0)
+            kpe, spe = s.get("keyframes_per_episode"), s.get("seconds_per_kept_episode")
+            lines.append(
+                f"| {task} | {split} | {s['kept']} | {s.get('seeds_tried', s['kept'] + s['skipped'])}"
+                f" | {s['skipped'] - replay} | {replay} | "
+                f"{'' if kpe is None else f'{kpe:.1f}'} | {'' if spe is None else f'{spe:.1f}'} |"
+            )
+    return "\n".join(lines)
+
+
 # ---------------------------------------------------------------------- writer
 class DemoWriter:
     """Writes the successful expert episodes of one task and split under ``root``.
