@@ -204,3 +204,26 @@ def test_selector_file_and_explicit_overrides(tiny_checkpoint, tmp_path):
         load_config(EvaluateConfig, None, ["episodes"])
     with pytest.raises(ConfigError, match="unknown strategy"):
         resolved(base[:2] + ["strategies=[boltzmann]"])
+
+
+def test_new_selector_settings_keep_old_fingerprints(tiny_checkpoint):
+    import hashlib
+
+    from uatorchrl.evaluation.store import FINGERPRINT_KEYS, fingerprint
+
+    base = [f"checkpoint={tiny_checkpoint}", "strategies=[greedy,ua-uncalibrated]"]
+    exact = resolve(load_config(EvaluateConfig, None, base))
+    assert exact["selector_extra"] is None
+    # the hash of the keys the first results files used: unchanged, so old episodes resume
+    old = json.dumps(
+        {k: exact.get(k) for k in FINGERPRINT_KEYS["ua-uncalibrated"]}, sort_keys=True, default=str
+    )
+    assert fingerprint(exact, "ua-uncalibrated") == hashlib.sha256(old.encode()).hexdigest()[:16]
+    region = resolve(load_config(EvaluateConfig, None, base + ["selector.method=region"]))
+    assert region["selector_extra"] == {"region_threshold": 0.05, "connectivity": 6}
+    assert fingerprint(region, "ua-uncalibrated") != fingerprint(exact, "ua-uncalibrated")
+    assert fingerprint(region, "greedy") == fingerprint(exact, "greedy")
+    cm = resolve(load_config(EvaluateConfig, None, base + ["selector.tau_cm=7.3"]))
+    assert cm["selector_extra"] == {"tau_cm": 7.3}
+    with pytest.raises(ConfigError, match="selector.method must be one of"):
+        resolve(load_config(EvaluateConfig, None, base + ["selector.method=boltzmann"]))

@@ -73,10 +73,25 @@ def _help(text: str, default: Any = MISSING, factory: Any = None) -> Any:
 class SelectorConfig:
     """How the uncertainty-aware strategies choose the translation voxel."""
 
-    method: str = _help("exact: Algorithm 1 over the whole grid; sparse: Algorithm 2", "exact")
+    method: str = _help(
+        "exact: Algorithm 1 over the whole grid; sparse: Algorithm 2; restricted: Algorithm 1 "
+        "over voxels with p >= beta * max p; region: most probable voxel of the heaviest region",
+        "exact",
+    )
     tau: float = _help("neighbourhood radius in voxels (5.0: the authors' released setting)", 5.0)
     distance: str = _help("euclidean: |a - a'| < tau; squared: |a - a'|^2 < tau", "euclidean")
     search_size: float | None = _help("Algorithm 2's search box side D (voxels)", None)
+    beta: float = _help(
+        "restricted: score only voxels with p >= beta * max p (0: exact, 1: greedy)", 0.3
+    )
+    region_threshold: float = _help(
+        "region: voxels with p >= region_threshold * max p form the connected regions", 0.05
+    )
+    connectivity: int = _help("region: voxel neighbours, 6 (faces), 18 or 26 (corners too)", 6)
+    tau_cm: float | None = _help(
+        "tau as a radius in cm (voxel size from the scene bounds); set: replaces tau", None
+    )
+    search_size_cm: float | None = _help("D in cm; set: replaces search_size", None)
 
 
 @dataclass

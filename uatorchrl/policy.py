@@ -34,9 +34,9 @@ def make_policy(
     strategy: Strategy = "ua-calibrated",
     *,
     scaler: TemperatureScaler | None = None,
-    tau: float = 5.0,
+    tau: float | None = None,
     distance: str = "euclidean",
-    selection: Literal["exact", "sparse"] = "exact",
+    selection: Literal["exact", "sparse", "restricted", "region"] = "exact",
     **selector_kwargs,
 ) -> TensorDictSequential:
     """Build the deployed policy for one strategy.
@@ -46,9 +46,15 @@ def make_policy(
         strategy: ``"greedy"``, ``"ua-uncalibrated"`` or ``"ua-calibrated"``.
         scaler: the fitted temperatures; required for ``"ua-calibrated"`` (it is made strict, so
             a task without a temperature is an error rather than a silent T = 1).
-        tau, distance: the neighbourhood (see :func:`~uatorchrl.modules.selector.select_voxel`).
-        selection: ``"exact"`` (Algorithm 1) or ``"sparse"`` (Algorithm 2).
-        **selector_kwargs: Algorithm 2's ``search_size``, ``search_step``, ...
+        tau, distance: the neighbourhood (see :func:`~uatorchrl.modules.selector.select_voxel`);
+            ``tau=None``: 5.0 voxels, or ``tau_cm=`` in ``selector_kwargs``.
+        selection: ``"exact"`` (Algorithm 1), ``"sparse"`` (Algorithm 2), ``"restricted"``
+            (Algorithm 1 over the voxels with ``p >= beta * max p``) or ``"region"`` (the most
+            probable voxel of the heaviest connected region).
+        **selector_kwargs: passed to :class:`~uatorchrl.modules.selector.UncertaintyAwareSelector`:
+            Algorithm 2's ``search_size``, ``search_step``, ...; ``beta``; ``region_threshold``,
+            ``connectivity``; ``tau_cm``, ``search_size_cm`` (the voxel size then comes from
+            ``("observation", "scene_bounds")``, as the voxelizer's box).
 
     Raises:
         ValueError: an unknown strategy, or ``"ua-calibrated"`` without a scaler.

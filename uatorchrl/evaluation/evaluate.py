@@ -52,6 +52,28 @@ _SELECTOR_FILE_KEYS = {
 """selector.json's ``chosen`` keys -> ``selector.*`` config keys."""
 
 
+SELECTION_METHODS = ("exact", "sparse", "restricted", "region")
+"""The uncertainty-aware selection methods an evaluation accepts (``selector.method``)."""
+
+
+def selector_extra(selector: dict[str, Any]) -> dict[str, Any]:
+    """The settings beyond tau/distance/method/search size that ``selector["method"]`` uses.
+
+    Examples:
+        >>> selector_extra({"method": "restricted", "beta": 0.3, "tau_cm": None,
+        ...                 "search_size_cm": None})
+        {'beta': 0.3}
+        >>> selector_extra({"method": "exact", "beta": 0.3, "tau_cm": 7.3, "search_size_cm": None})
+        {'tau_cm': 7.3}
+    """
+    keys = {"restricted": ("beta",), "region": ("region_threshold", "connectivity")}
+    out = {k: selector[k] for k in keys.get(selector["method"], ())}
+    for k in ("tau_cm", "search_size_cm"):
+        if selector.get(k) is not None:
+            out[k] = selector[k]
+    return out
+
+
 def _check_positive(name: str, value: Any) -> None:
     if not isinstance(value, int) or value < 1:
         raise ConfigError(f"{name} must be a positive integer, got {value!r}: set {name}=N")
@@ -124,8 +146,11 @@ def resolve(cfg: EvaluateConfig) -> dict[str, Any]:
                 and "selector" not in explicit
             ):
                 selector[key] = chosen[file_key]
-    if selector["method"] not in ("exact", "sparse"):
-        raise ConfigError(f"selector.method must be exact or sparse, got {selector['method']!r}")
+    if selector["method"] not in SELECTION_METHODS:
+        raise ConfigError(
+            f"selector.method must be one of {', '.join(SELECTION_METHODS)}, got "
+            f"{selector['method']!r}"
+        )
     temps = cfg.temperatures or str(ckpt_path.parent / "calibration" / "temperatures.json")
     temps_sha = None
     if "ua-calibrated" in strategies:
@@ -159,6 +184,9 @@ def resolve(cfg: EvaluateConfig) -> dict[str, Any]:
         "distance": selector["distance"],
         "selection": selector["method"],
         "search_size": selector["search_size"],
+        # the newer selector settings, only those the chosen method uses (so the fingerprints
+        # of runs made before they existed stay valid)
+        "selector_extra": selector_extra(selector) or None,
         "workers": cfg.collector.workers,
         "backend": cfg.collector.backend,
         "ray_address": cfg.collector.ray_address,
@@ -210,7 +238,13 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
     )
     log = EpisodeLog(out / EPISODES_FILE)
     bar = tqdm(total=n_all, initial=n_all - n_todo, disable=not run["progress"], desc="episodes")
-    sel_kwargs = {"search_size": run["search_size"]} if run["search_size"] else {}
+    extra = dict(run["selector_extra"] or {})
+    # search_size_cm, when set, replaces search_size (the selector refuses both)
+    sel_kwargs = (
+        {"search_size": run["search_size"]}
+        if run["search_size"] and "search_size_cm" not in extra
+        else {}
+    )
     try:
         for (task, strategy), pending in todo.items():
             if not pending:
@@ -219,10 +253,11 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
                 actor,
                 strategy,
                 scaler=scaler,
-                tau=run["tau"],
+                tau=None if "tau_cm" in extra else run["tau"],
                 distance=run["distance"],
                 selection=run["selection"],
                 **sel_kwargs,
+                **extra,
             )
             bar.set_postfix_str(f"{task} {strategy}")
             t0 = time.perf_counter()

@@ -73,10 +73,20 @@ def sha256_file(path: str | os.PathLike) -> str:
     return h.hexdigest()
 
 
+OPTIONAL_FINGERPRINT_KEYS: dict[str, tuple[str, ...]] = {
+    "greedy": (),
+    "ua-uncalibrated": ("selector_extra",),
+    "ua-calibrated": ("selector_extra",),
+}
+"""Settings hashed only when set (not ``None``): added after the first results files, so the
+fingerprints of episodes that did not use them stay what they were."""
+
+
 def fingerprint(run: dict[str, Any], strategy: str) -> str:
     """A short hash of the settings an episode of ``strategy`` depends on."""
-    keys = FINGERPRINT_KEYS[strategy]
-    blob = json.dumps({k: run.get(k) for k in keys}, sort_keys=True, default=str)
+    data = {k: run.get(k) for k in FINGERPRINT_KEYS[strategy]}
+    data.update({k: run[k] for k in OPTIONAL_FINGERPRINT_KEYS[strategy] if run.get(k) is not None})
+    blob = json.dumps(data, sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 

@@ -30,6 +30,30 @@ block and its halo) or, when measured costs say it is cheaper, over their boundi
 summed-area-table kernel. Nearly uniform grids prune nothing and take that kernel over the whole
 grid. ``benchmarks/selector.py`` measures it against dense conv3d, FFT and the released code's
 Algorithm 2.
+
+Two selectors never execute an implausible voxel (a large ball's argmax can land between or
+beside the modes, where ``p`` is small):
+
+* ``method="restricted"``: Algorithm 1's argmax taken only over the *plausible* voxels,
+  ``p(a) >= beta * max p`` (``beta = 0``: ``"exact"``; ``beta = 1``: the argmax voxels).
+* ``method="region"``: the voxels with ``p(a) >= region_threshold * max p`` split into
+  connected regions (6- or 26-connectivity); the region holding the most probability wins and
+  its most probable voxel is executed.
+
+Both thresholds are decided on the logits in float64 (``logit(a) - max logit >= log(beta)``,
+the same inequality as on ``p``, free of the float32 rounding and the ``e**-60`` floor of
+:func:`probabilities`).
+
+**Units.** ``tau`` and Algorithm 2's ``D`` are in voxels; ``tau_cm`` / ``search_size_cm`` give
+them in centimetres with the grid's ``voxel_size_cm`` (:class:`UncertaintyAwareSelector` derives
+it from ``("observation", "scene_bounds")``, which are in metres). ``tau_cm`` is always a radius:
+``tau = tau_cm / voxel_size_cm`` for ``"euclidean"``, ``(tau_cm / voxel_size_cm) ** 2`` for
+``"squared"`` -- the same ball. A converted radius whose square lies within a relative ``1e-6``
+of an integer squared norm is put exactly on that shell (so, like ``tau`` itself, the boundary
+stays excluded and float32 round-off in the bounds adds or drops no shell); a converted ``D``
+within ``1e-6`` of an integer is rounded to it. The cm ball is a voxel ball only if voxels are
+cubes: per-axis voxel sizes that differ by more than a relative ``1e-3`` are an error (their
+mean is used otherwise).
 """
 
 from __future__ import annotations
@@ -38,8 +62,10 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
+import numpy as np
 import torch
 import torch.nn.functional as F
+from scipy import ndimage
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
@@ -47,7 +73,8 @@ from tensordict.utils import NestedKey
 from uatorchrl.heads import SCALED_LOGITS_KEY, flat_translation_index, unflatten_translation_index
 
 Distance = Literal["squared", "euclidean"]
-Method = Literal["greedy", "exact", "sparse"]
+Method = Literal["greedy", "exact", "sparse", "restricted", "region"]
+METHODS: tuple[str, ...] = ("greedy", "exact", "sparse", "restricted", "region")
 
 SCORE_SCALE = 2.0**50
 """Probabilities are quantised to multiples of ``1 / SCORE_SCALE`` before they are summed."""
@@ -60,6 +87,15 @@ _VOXEL_COST_NS = 22
 _SLAB = 8  # rows per slab of the dense kernel (cache-sized operands)
 _SEED_BLOCKS = 8  # blocks scored first to raise the lower bound before pruning
 _FLOOR_ALPHA = math.exp(-59.0)  # below this alpha, probabilities()' floor (e**-60) matters
+# "restricted" scores its candidates by gathering their ball (~6.5 ns per candidate and offset,
+# measured on the same CPU) or densely over their bounding box, whichever is cheaper.
+_GATHER_COST_NS = 6
+_UNIT_RTOL = 1e-6  # cm -> voxel conversions this close to a shell / an integer snap onto it
+_ANISO_RTOL = 1e-3  # per-axis voxel sizes must agree this closely for a cm ball
+DEFAULT_TAU = 5.0
+"""``tau`` (voxels, ``"euclidean"``) when neither ``tau`` nor ``tau_cm`` is given."""
+DEFAULT_SEARCH_SIZE = 20.0
+"""Algorithm 2's ``D`` (voxels) when neither ``search_size`` nor ``search_size_cm`` is given."""
 
 
 # --------------------------------------------------------------------------------------
@@ -486,6 +522,207 @@ def _select_sparse_one(
     return chosen, best, greedy
 
 
+def plausible(logits: torch.Tensor, fraction: float) -> torch.Tensor:
+    """Which voxels of one grid have ``p(a) >= fraction * max p`` (bool, the grid's shape).
+
+    Decided as ``logit(a) - max logit >= log(fraction)`` in float64: ``fraction = 1`` keeps
+    exactly the maximal logits, ``fraction = 0`` every voxel (masked ``-inf`` ones included).
+
+    Examples:
+        >>> plausible(torch.tensor([[[0.0, -1.0, -2.0]]]), math.exp(-1.0)).tolist()
+        [[[True, True, False]]]
+    """
+    x = logits.double()
+    floor = math.log(fraction) if fraction > 0 else -math.inf
+    return (x - x.max()) >= floor
+
+
+def _select_restricted_one(
+    logits: torch.Tensor, tau: float, distance: Distance, beta: float
+) -> tuple[int, float, int]:
+    """Algorithm 1's argmax over the voxels with ``p >= beta * max p`` (exact scores)."""
+    shape = tuple(logits.shape)
+    greedy = _greedy(logits)
+    mask = plausible(logits, beta)  # holds the greedy voxel: beta <= 1
+    n_cand = int(mask.sum())
+    cand = cand_idx = None
+    if n_cand <= 2**16:  # the candidates' bounding box from their indices ...
+        cand = mask.reshape(-1).nonzero().squeeze(-1)  # ascending flat indices
+        cand_idx = unflatten_translation_index(cand, shape)
+        lo = cand_idx.min(0).values.tolist()
+        hi = (cand_idx.max(0).values + 1).tolist()
+    else:  # ... or, for many, from the mask's projections on each axis
+        lo, hi = [], []
+        for axis in range(3):
+            hit = mask.any(dim=tuple(a for a in range(3) if a != axis)).nonzero().squeeze(-1)
+            lo.append(int(hit[0]))
+            hi.append(int(hit[-1]) + 1)
+    box = tuple(b - a for a, b in zip(lo, hi))
+    p = probabilities(logits)
+    offsets = neighbourhood_offsets(tau, distance)
+    r = int(offsets.abs().max()) if len(offsets) else 0
+    ppad = F.pad(p, (r, r, r, r, r, r))
+    if n_cand * len(offsets) * _GATHER_COST_NS > math.prod(box) * _VOXEL_COST_NS:
+        # many candidates: dense ball sums over their bounding box, non-candidates masked out
+        (i0, j0, k0), (i1, j1, k1) = lo, hi
+        halo = ppad[i0 : i1 + 2 * r, j0 : j1 + 2 * r, k0 : k1 + 2 * r]
+        box_scores = _dense_ball_sums(halo, _disc_plan(tau, distance), box)
+        box_scores.masked_fill_(~mask[i0:i1, j0:j1, k0:k1], -1.0)  # scores are >= 0
+        best = box_scores.max()
+        win = (box_scores == best).nonzero() + torch.tensor(lo)
+        parts = [(float(best), flat_translation_index(win, shape))]
+    else:
+        # few candidates: gather each one's ball from the zero-padded grid, quantise, sum
+        if cand is None:
+            cand = mask.reshape(-1).nonzero().squeeze(-1)
+            cand_idx = unflatten_translation_index(cand, shape)
+        pflat = ppad.reshape(-1)
+        ps = ppad.shape
+        strides = torch.tensor([ps[1] * ps[2], ps[2], 1])
+        off_flat = offsets @ strides
+        base = (cand_idx + r) @ strides
+        scores = torch.empty(len(cand), dtype=torch.float64)
+        chunk = max(1, 2**20 // max(1, len(offsets)))  # bounds the [chunk, K] gather buffer
+        for start in range(0, len(cand), chunk):
+            idx = base[start : start + chunk, None] + off_flat[None]
+            scores[start : start + chunk] = quantise(pflat[idx]).sum(-1)
+        parts = [_best(scores, cand)]
+    chosen, best_score = _pick(parts, greedy)
+    return chosen, best_score, greedy
+
+
+_STRUCTURES = {6: 1, 18: 2, 26: 3}  # connectivity -> ndimage.generate_binary_structure rank
+
+
+def _select_region_one(
+    logits: torch.Tensor, threshold: float, connectivity: int
+) -> tuple[int, float, int]:
+    """Most probable voxel of the heaviest connected region of ``p >= threshold * max p``."""
+    greedy = _greedy(logits)
+    mask = plausible(logits, threshold)
+    structure = ndimage.generate_binary_structure(3, _STRUCTURES[connectivity])
+    labels_np, n = ndimage.label(mask.numpy(), structure=structure)
+    labels = torch.from_numpy(labels_np.astype(np.int64, copy=False)).reshape(-1)
+    fg = labels.nonzero().squeeze(-1)  # the voxels above the threshold, ascending
+    fg_labels = labels[fg]
+    q = quantise(probabilities(logits).reshape(-1)[fg])
+    # Region masses: sums of float64 integers below 2**53, exact in any order. Label 0 is the
+    # background (voxels under the threshold).
+    mass = torch.zeros(n + 1, dtype=torch.float64).index_add_(0, fg_labels, q)
+    mass[0] = -1.0
+    best = mass.max()
+    tied = (mass == best).nonzero().squeeze(-1)
+    g_label = int(labels[greedy])  # the greedy voxel always passes the threshold
+    if bool((tied == g_label).any()):
+        region = g_label
+    else:  # the tied region whose first voxel (C order) comes first
+        first = torch.full((n + 1,), labels.numel(), dtype=torch.long)
+        first.scatter_reduce_(0, fg_labels, fg, reduce="amin")
+        region = int(tied[first[tied].argmin()])
+    members = fg[fg_labels == region]  # ascending
+    vals = logits.reshape(-1)[members]
+    chosen = int(members[(vals == vals.max()).nonzero()[0, 0]])  # first maximal logit
+    return chosen, float(best), greedy
+
+
+# --------------------------------------------------------------------------------------
+# Units: centimetres -> voxels
+# --------------------------------------------------------------------------------------
+def _grid_voxel_sizes(voxel_size_cm, batch: tuple[int, ...]) -> list[float]:
+    """One isotropic voxel size (cm) per grid from a number or a tensor broadcastable to
+    ``[*B, 3]``; per-axis sizes that differ by more than ``_ANISO_RTOL`` are an error."""
+    v = torch.as_tensor(voxel_size_cm, dtype=torch.float64)
+    try:
+        v = torch.broadcast_to(v if v.dim() else v.reshape(1), batch + (3,))
+    except RuntimeError as exc:
+        raise ValueError(
+            f"voxel_size_cm must be a number or broadcast to [*B, 3] = {list(batch + (3,))} "
+            f"(cm per voxel, per grid and axis), got shape {list(v.shape)}"
+        ) from exc
+    v = v.reshape(-1, 3)
+    if not (torch.isfinite(v).all() and (v > 0).all()):
+        raise ValueError(f"voxel_size_cm must be finite and > 0, got {voxel_size_cm!r}")
+    spread = (v.max(-1).values - v.min(-1).values) / v.min(-1).values
+    if (spread > _ANISO_RTOL).any():
+        bad = v[int(spread.argmax())].tolist()
+        raise ValueError(
+            f"tau_cm / search_size_cm need cubic voxels (the ball is isotropic in voxel "
+            f"indices), but a grid's voxels are {bad} cm along (x, y, z); give tau / "
+            "search_size in voxels instead"
+        )
+    return v.mean(-1).tolist()
+
+
+def cm_to_tau(tau_cm: float, voxel_size_cm: float, distance: Distance = "euclidean") -> float:
+    """The voxel ``tau`` of the ball of radius ``tau_cm`` centimetres (see the module doc).
+
+    Examples:
+        >>> cm_to_tau(7.3, 1.46), cm_to_tau(7.3, 1.46, "squared")
+        (5.0, 25.0)
+        >>> cm_to_tau(7.3, 1.4600000381)  # float32 bounds' round-off: still exactly 5 voxels
+        5.0
+    """
+    ratio = float(tau_cm) / float(voxel_size_cm)
+    r2 = ratio * ratio
+    n = round(r2)
+    if abs(r2 - n) <= _UNIT_RTOL * max(1.0, r2):
+        r2, ratio = float(n), math.sqrt(n)
+    return r2 if distance == "squared" else ratio
+
+
+def cm_to_search_size(search_size_cm: float, voxel_size_cm: float) -> float:
+    """Algorithm 2's ``D`` in voxels from centimetres (within ``1e-6`` of an integer: it).
+
+    Examples:
+        >>> cm_to_search_size(29.2, 1.46)
+        20.0
+    """
+    d = float(search_size_cm) / float(voxel_size_cm)
+    n = round(d)
+    return float(n) if abs(d - n) <= _UNIT_RTOL * max(1.0, d) else d
+
+
+def _resolve_units(
+    tau, tau_cm, search_size, search_size_cm, voxel_size_cm, distance, n_grids, batch
+) -> tuple[list[float], list[float]]:
+    """Per grid: ``tau`` and ``D`` in voxels."""
+    if tau is not None and tau_cm is not None:
+        raise ValueError(
+            f"give tau (voxels) or tau_cm (centimetres), not both (got tau={tau!r}, "
+            f"tau_cm={tau_cm!r})"
+        )
+    if search_size is not None and search_size_cm is not None:
+        raise ValueError(
+            f"give search_size (voxels) or search_size_cm (centimetres), not both (got "
+            f"search_size={search_size!r}, search_size_cm={search_size_cm!r})"
+        )
+    for name, value in (("tau_cm", tau_cm), ("search_size_cm", search_size_cm)):
+        if value is not None and not (
+            isinstance(value, (int, float)) and math.isfinite(value) and value > 0
+        ):
+            raise ValueError(f"{name} must be a finite number of centimetres > 0, got {value!r}")
+    if tau_cm is None and search_size_cm is None:
+        taus = [DEFAULT_TAU if tau is None else tau] * n_grids
+        sizes = [DEFAULT_SEARCH_SIZE if search_size is None else search_size] * n_grids
+        return taus, sizes
+    if voxel_size_cm is None:
+        given = "tau_cm" if tau_cm is not None else "search_size_cm"
+        raise ValueError(
+            f"{given} needs the grid's voxel size: pass voxel_size_cm= (cm per voxel), or use "
+            "UncertaintyAwareSelector, which reads ('observation', 'scene_bounds')"
+        )
+    vs = _grid_voxel_sizes(voxel_size_cm, batch)
+    if tau_cm is not None:
+        taus = [cm_to_tau(tau_cm, v, distance) for v in vs]
+    else:
+        taus = [DEFAULT_TAU if tau is None else tau] * n_grids
+    if search_size_cm is not None:
+        sizes = [cm_to_search_size(search_size_cm, v) for v in vs]
+    else:
+        sizes = [DEFAULT_SEARCH_SIZE if search_size is None else search_size] * n_grids
+    return taus, sizes
+
+
 # --------------------------------------------------------------------------------------
 # Public functional API and the TensorDict module
 # --------------------------------------------------------------------------------------
@@ -495,8 +732,10 @@ class SelectorOutput:
 
     Attributes:
         index: the chosen voxel ``[*B, 3]`` (int64).
-        score: its neighbourhood probability ``S / 2**50`` ``[*B]`` (float32); for
-            ``"sparse"`` the mass of the kept actions only, as Algorithm 2 defines it.
+        score: ``[*B]`` (float32): the chosen voxel's neighbourhood probability ``S / 2**50``
+            (``"greedy"``, ``"exact"``, ``"restricted"``); for ``"sparse"`` the mass of the
+            kept actions only, as Algorithm 2 defines it; for ``"region"`` the probability of
+            the chosen region.
         greedy_index: the argmax voxel ``[*B, 3]``.
     """
 
@@ -508,39 +747,79 @@ class SelectorOutput:
 def select_voxel(
     logits: torch.Tensor,
     method: Method = "exact",
-    tau: float = 5.0,
+    tau: float | None = None,
     distance: Distance = "euclidean",
     *,
-    search_size: float = 20,
+    search_size: float | None = None,
     search_step: int = 1,
     alpha: float | None = None,
     top_k: int = 4000,
     center: Literal["mean", "trunc"] = "mean",
+    beta: float = 0.3,
+    region_threshold: float = 0.05,
+    connectivity: int = 6,
+    tau_cm: float | None = None,
+    search_size_cm: float | None = None,
+    voxel_size_cm: float | torch.Tensor | None = None,
 ) -> SelectorOutput:
     """Choose a voxel per grid of translation logits ``[*B, Vi, Vj, Vk]``.
 
     Args:
         logits: (temperature-scaled) translation logits; softmax is taken over the last 3 dims.
-        method: ``"greedy"`` (argmax), ``"exact"`` (Algorithm 1 over the whole grid) or
-            ``"sparse"`` (Algorithm 2).
-        tau: neighbourhood threshold, > 0, in voxels (``"squared"``: in voxels squared).
+        method: ``"greedy"`` (argmax), ``"exact"`` (Algorithm 1 over the whole grid),
+            ``"sparse"`` (Algorithm 2), ``"restricted"`` (Algorithm 1's argmax over the voxels
+            with ``p >= beta * max p`` only) or ``"region"`` (the most probable voxel of the
+            connected region of ``p >= region_threshold * max p`` holding the most probability).
+        tau: neighbourhood threshold, > 0, in voxels (``"squared"``: in voxels squared);
+            ``None``: 5.0, or ``tau_cm`` converted. Not used by ``"region"``.
         distance: ``"euclidean"`` (``||a - a'|| < tau``, the released code) or ``"squared"``
             (``||a - a'||^2 < tau``, the paper).
         search_size: Algorithm 2's box side ``D`` (>= 1): voxels within ``D / 2`` of the centre
-            on every axis, clipped to the grid.
+            on every axis, clipped to the grid; ``None``: 20, or ``search_size_cm`` converted.
         search_step: Algorithm 2's sampling step inside the box (the released code uses 2).
         alpha: Algorithm 2's probability threshold; ``None`` means ``1 / |A|``. Masked voxels
             (logit ``-inf``, ``p = 0``) are never kept, even with ``alpha = 0``.
         top_k: Algorithm 2 keeps at most this many actions above ``alpha``.
         center: Algorithm 2's centre: ``"mean"`` of the kept voxels (the paper) or ``"trunc"``
             (the mean truncated to integers, as the released code).
+        beta: ``"restricted"``: only voxels with ``p >= beta * max p`` (in ``[0, 1]``) are
+            scored. ``0`` is ``"exact"``; ``1`` keeps the maximal-logit voxels only, i.e.
+            ``"greedy"`` unless several voxels share the maximal logit (then the one of them
+            with the largest ``S``). Ties in ``S``: as ``"exact"`` (below).
+        region_threshold: ``"region"``: the voxels with ``p >= region_threshold * max p`` (in
+            ``[0, 1]``) form the regions. ``0`` makes the whole grid one region (greedy).
+        connectivity: ``"region"``: voxels are neighbours if they share a face (``6``), a face
+            or an edge (``18``) or a face, edge or corner (``26``).
+        tau_cm: ``tau`` as a ball radius in centimetres (for ``"squared"`` too); needs
+            ``voxel_size_cm``; exclusive with ``tau``.
+        search_size_cm: ``D`` in centimetres; needs ``voxel_size_cm``; exclusive with
+            ``search_size``.
+        voxel_size_cm: centimetres per voxel: a number, or a tensor broadcastable to ``[*B, 3]``
+            (per grid and axis; the axes must agree within a relative ``1e-3``). Only used to
+            convert ``tau_cm`` / ``search_size_cm``.
 
     Returns:
         A :class:`SelectorOutput`.
 
+    Ties: ``"exact"``, ``"sparse"`` and ``"restricted"`` give a tie in ``S`` (exact integer sums)
+    to the greedy voxel when it is among the maximisers, else to the maximiser with the smallest
+    flat (C-order) index. ``"region"`` gives a tie in region mass to the region holding the
+    greedy voxel, else to the region whose first voxel (C order) comes first, and executes the
+    region's first maximal-logit voxel (C order).
+
+    Cost on a 100^3 grid (float32 logits, one thread of a 2-core x86 CPU shared with a training
+    run, so +-50%; ``python`` timings of this module): on peaked mixtures of Gaussian blobs
+    ``"greedy"`` ~3 ms, ``"exact"`` (tau 5) 6-17 ms, ``"restricted"`` (tau 5, beta 0.3)
+    8-25 ms, ``"region"`` (0.05) 11-18 ms (26-connectivity ~15% more); on a near-uniform grid
+    (every voxel plausible) ``"exact"`` 30-50 ms, ``"restricted"`` 35-60 ms (also ``beta = 0``
+    on any grid: dense scores of the candidates' box), ``"region"`` 30-75 ms.
+
     Raises:
         ValueError: not a 3-D grid, NaN or +inf logits, ``tau <= 0``, ``search_size < 1``,
-            ``search_step < 1``, ``top_k < 1``, or an unknown method/distance.
+            ``search_step < 1``, ``top_k < 1``, ``beta`` or ``region_threshold`` outside
+            ``[0, 1]``, ``connectivity`` not 6, 18 or 26, an unknown method/distance, both
+            ``tau`` and ``tau_cm`` (or ``search_size`` and ``search_size_cm``), centimetres
+            without ``voxel_size_cm``, or non-cubic voxels with centimetres.
 
     Examples:
         >>> logits = torch.full((5, 5, 5), -10.0)
@@ -550,22 +829,64 @@ def select_voxel(
         [0, 0, 0]
         >>> select_voxel(logits, "exact", tau=1.2).index.tolist()
         [3, 3, 3]
+
+        Two modes 8 voxels apart: a large ball's argmax lands between them, where ``p`` is
+        tiny; ``"restricted"`` and ``"region"`` stay on a mode.
+
+        >>> logits = torch.full((1, 1, 17), -20.0)
+        >>> logits[0, 0, [4, 12]] = 0.0
+        >>> logits[0, 0, [3, 5, 11, 13]] = -1.0
+        >>> select_voxel(logits, "exact", tau=5.0).index.tolist()
+        [0, 0, 8]
+        >>> select_voxel(logits, "restricted", tau=5.0, beta=0.3).index.tolist()
+        [0, 0, 4]
+        >>> select_voxel(logits, "region").index.tolist()
+        [0, 0, 4]
+
+        Centimetres: 7.3 cm on 1.46 cm voxels is tau = 5 voxels.
+
+        >>> a = select_voxel(logits, "exact", tau_cm=7.3, voxel_size_cm=1.46)
+        >>> a.index.tolist() == select_voxel(logits, "exact", tau=5.0).index.tolist()
+        True
     """
-    _check_args(logits, method, tau, distance, search_size, search_step, top_k, center)
-    batch = logits.shape[:-3]
+    _check_args(
+        logits,
+        method=method,
+        tau=tau,
+        distance=distance,
+        search_size=search_size,
+        search_step=search_step,
+        top_k=top_k,
+        center=center,
+        beta=beta,
+        region_threshold=region_threshold,
+        connectivity=connectivity,
+    )
+    batch = tuple(logits.shape[:-3])
     grids = logits.detach().reshape((-1,) + tuple(logits.shape[-3:])).cpu()
+    taus, sizes = _resolve_units(
+        tau, tau_cm, search_size, search_size_cm, voxel_size_cm, distance, len(grids), batch
+    )
+    if method == "sparse" and search_size_cm is not None:
+        for d in sizes:
+            if d < 1:
+                raise ValueError(
+                    f"search_size_cm={search_size_cm!r} is {d:.3g} voxels; D must be >= 1 voxel"
+                )
     chosen, scores, greedy = [], [], []
     with torch.no_grad():
-        for g in grids:
+        for g, t, d in zip(grids, taus, sizes):
             if method == "greedy":
                 gf = _greedy(g)
-                c, sc = gf, float(dense_scores_at(g, gf, tau, distance))
+                c, sc = gf, float(dense_scores_at(g, gf, t, distance))
             elif method == "exact":
-                c, sc, gf = _select_exact_one(g, tau, distance)
+                c, sc, gf = _select_exact_one(g, t, distance)
+            elif method == "sparse":
+                c, sc, gf = _select_sparse_one(g, t, distance, d, search_step, alpha, top_k, center)
+            elif method == "restricted":
+                c, sc, gf = _select_restricted_one(g, t, distance, float(beta))
             else:
-                c, sc, gf = _select_sparse_one(
-                    g, tau, distance, search_size, search_step, alpha, top_k, center
-                )
+                c, sc, gf = _select_region_one(g, float(region_threshold), connectivity)
             chosen.append(c)
             scores.append(sc / SCORE_SCALE)
             greedy.append(gf)
@@ -591,16 +912,59 @@ def dense_scores_at(
     return float(quantise(p[nbrs[:, 0], nbrs[:, 1], nbrs[:, 2]]).sum())
 
 
-def _check_args(logits, method, tau, distance, search_size, search_step, top_k, center) -> None:
-    if method not in ("greedy", "exact", "sparse"):
-        raise ValueError(f"method must be 'greedy', 'exact' or 'sparse', got {method!r}")
+def voxel_size_from_bounds(bounds: torch.Tensor, grid: tuple[int, int, int]) -> torch.Tensor:
+    """Centimetres per voxel ``[*B, 3]`` from scene bounds in metres ``[*B, 6]`` (lo xyz, hi xyz).
+
+    ``100 * (hi - lo) / V`` per axis, in float64 (the grid's axes are ``x, y, z``).
+
+    Examples:
+        >>> voxel_size_from_bounds(torch.tensor([-0.73, -0.73, 0.0, 0.73, 0.73, 1.46]), (100, 100, 100))
+        tensor([1.4600, 1.4600, 1.4600], dtype=torch.float64)
+    """
+    b = torch.as_tensor(bounds).double()
+    if b.shape[-1:] != (6,):
+        raise ValueError(
+            f"scene bounds must be [*B, 6] (xmin, ymin, zmin, xmax, ymax, zmax), got {list(b.shape)}"
+        )
+    return (b[..., 3:] - b[..., :3]) * 100.0 / torch.tensor(grid, dtype=torch.float64)
+
+
+def _check_fraction(name: str, value: float) -> None:
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and 0 <= value <= 1):
+        raise ValueError(f"{name} must be a number in [0, 1] (a fraction of max p), got {value!r}")
+
+
+def _check_args(
+    logits,
+    *,
+    method,
+    tau,
+    distance,
+    search_size,
+    search_step,
+    top_k,
+    center,
+    beta=0.3,
+    region_threshold=0.05,
+    connectivity=6,
+) -> None:
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if distance not in ("squared", "euclidean"):
         raise ValueError(
             f"distance must be 'squared' (the paper) or 'euclidean' (the released code), got {distance!r}"
         )
     if center not in ("mean", "trunc"):
         raise ValueError(f"center must be 'mean' or 'trunc', got {center!r}")
-    _check_tau(tau)
+    if tau is not None:
+        _check_tau(tau)
+    _check_fraction("beta", beta)
+    _check_fraction("region_threshold", region_threshold)
+    if connectivity not in _STRUCTURES or isinstance(connectivity, bool):
+        raise ValueError(
+            f"connectivity must be 6 (faces), 18 (faces, edges) or 26 (faces, edges, corners), "
+            f"got {connectivity!r}"
+        )
     if not isinstance(logits, torch.Tensor) or logits.dim() < 3 or min(logits.shape[-3:]) < 1:
         shape = tuple(logits.shape) if isinstance(logits, torch.Tensor) else type(logits).__name__
         raise ValueError(
@@ -622,7 +986,7 @@ def _check_args(logits, method, tau, distance, search_size, search_step, top_k, 
         )
     if torch.isneginf(peak).any():
         raise ValueError("a translation grid is -inf everywhere: no voxel has probability > 0")
-    if not (math.isfinite(search_size) and search_size >= 1):
+    if search_size is not None and not (math.isfinite(search_size) and search_size >= 1):
         raise ValueError(f"search_size D must be >= 1 voxel, got {search_size!r}")
     if not (isinstance(search_step, int) and search_step >= 1):
         raise ValueError(f"search_step must be an integer >= 1, got {search_step!r}")
@@ -634,22 +998,33 @@ class UncertaintyAwareSelector(TensorDictModuleBase):
     """Picks the discrete keyframe action: uncertainty-aware translation, argmax for the rest.
 
     Reads ``(logits_key, head)`` for the translation head (``[*B, V, V, V]``) and for every head
-    in ``discrete_heads``; writes
+    in ``discrete_heads`` (and ``bounds_key`` when centimetres need the voxel size); writes
 
     * ``("action_index", "translation")`` — the chosen voxel ``[*B, 3]`` (int64),
     * ``("action_index", "greedy_translation")`` — the argmax voxel ``[*B, 3]``,
-    * ``"neighbourhood_score"`` — the probability in the chosen voxel's neighbourhood ``[*B]``,
+    * ``"neighbourhood_score"`` — :attr:`SelectorOutput.score` of the chosen voxel ``[*B]``,
     * ``("action_index", "rotation")`` ``[*B, 3]``, ``("action_index", "gripper")`` ``[*B]``,
       ``("action_index", "collision")`` ``[*B]`` — argmax of those heads (as the paper).
 
     Args:
-        method: ``"greedy"``, ``"exact"`` (default) or ``"sparse"``; see :func:`select_voxel`.
-        tau: neighbourhood threshold (default 5.0 with ``distance="euclidean"``).
+        method: ``"greedy"``, ``"exact"`` (default), ``"sparse"``, ``"restricted"`` or
+            ``"region"``; see :func:`select_voxel`.
+        tau: neighbourhood threshold in voxels (``None``: 5.0 with ``distance="euclidean"``,
+            or ``tau_cm``).
         distance: ``"euclidean"`` (default, the released code) or ``"squared"`` (the paper).
         grid_size: expected ``V`` (an int or a 3-tuple); ``None`` accepts any grid.
         logits_key: where the (scaled) logits live; default ``"scaled_logits"``.
         discrete_heads: heads that stay argmax.
-        **sparse_kwargs: ``search_size``, ``search_step``, ``alpha``, ``top_k``, ``center``.
+        search_size, search_step, alpha, top_k, center: Algorithm 2's settings.
+        beta: ``"restricted"``'s plausibility fraction (default 0.3).
+        region_threshold, connectivity: ``"region"``'s settings (default 0.05, 6).
+        tau_cm, search_size_cm: ``tau`` / ``D`` in centimetres (exclusive with ``tau`` /
+            ``search_size``).
+        voxel_size_cm: a fixed voxel size (cm) for the conversion; ``None`` derives it per
+            sample from ``bounds_key`` (metres, ``[*B, 6]``: lo xyz, hi xyz) and the grid shape,
+            ``100 * (hi - lo) / V`` per axis. Non-cubic voxels are an error.
+        bounds_key: where the scene bounds live; read only for centimetres without
+            ``voxel_size_cm``.
 
     Examples:
         >>> import torch
@@ -662,44 +1037,94 @@ class UncertaintyAwareSelector(TensorDictModuleBase):
         >>> out = sel(td)
         >>> out["action_index", "translation"].shape, out["neighbourhood_score"].shape
         (torch.Size([2, 3]), torch.Size([2]))
+
+        Centimetres, with the voxel size from the scene bounds (1.46 m / 8 voxels):
+
+        >>> td["observation"] = TensorDict(
+        ...     {"scene_bounds": torch.tensor([0.0, 0, 0, 1.46, 1.46, 1.46]).expand(2, 6)}, [2])
+        >>> sel = UncertaintyAwareSelector(method="restricted", tau_cm=36.5, beta=0.3)
+        >>> sel.in_keys[-1]
+        ('observation', 'scene_bounds')
+        >>> sel(td)["action_index", "translation"].shape
+        torch.Size([2, 3])
     """
 
     def __init__(
         self,
         method: Method = "exact",
-        tau: float = 5.0,
+        tau: float | None = None,
         distance: Distance = "euclidean",
         *,
         grid_size: int | tuple[int, int, int] | None = None,
         logits_key: NestedKey = SCALED_LOGITS_KEY,
         discrete_heads: tuple[str, ...] = ("rotation", "gripper", "collision"),
-        search_size: float = 20,
+        search_size: float | None = None,
         search_step: int = 1,
         alpha: float | None = None,
         top_k: int = 4000,
         center: Literal["mean", "trunc"] = "mean",
+        beta: float = 0.3,
+        region_threshold: float = 0.05,
+        connectivity: int = 6,
+        tau_cm: float | None = None,
+        search_size_cm: float | None = None,
+        voxel_size_cm: float | None = None,
+        bounds_key: NestedKey = ("observation", "scene_bounds"),
     ) -> None:
         super().__init__()
         dummy = torch.zeros(1, 1, 1)
-        _check_args(dummy, method, tau, distance, search_size, search_step, top_k, center)
+        _check_args(
+            dummy,
+            method=method,
+            tau=tau,
+            distance=distance,
+            search_size=search_size,
+            search_step=search_step,
+            top_k=top_k,
+            center=center,
+            beta=beta,
+            region_threshold=region_threshold,
+            connectivity=connectivity,
+        )
+        # the unit checks (both given, bad cm, bad fixed voxel size) fail here, not mid-episode
+        _resolve_units(
+            tau,
+            tau_cm,
+            search_size,
+            search_size_cm,
+            1.0 if voxel_size_cm is None else voxel_size_cm,
+            distance,
+            1,
+            (),
+        )
         if isinstance(grid_size, int):
             grid_size = (grid_size,) * 3
-        self.method, self.tau, self.distance, self.grid_size = (
-            method,
-            float(tau),
-            distance,
-            grid_size,
-        )
-        self.sparse_kwargs = dict(
+        if tau is None and tau_cm is None:
+            tau = DEFAULT_TAU
+        self.method, self.distance, self.grid_size = method, distance, grid_size
+        self.tau = None if tau is None else float(tau)
+        self.tau_cm, self.voxel_size_cm = tau_cm, voxel_size_cm
+        self.select_kwargs = dict(
             search_size=search_size,
             search_step=search_step,
             alpha=alpha,
             top_k=top_k,
             center=center,
+            beta=beta,
+            region_threshold=region_threshold,
+            connectivity=connectivity,
+            tau_cm=tau_cm,
+            search_size_cm=search_size_cm,
         )
         prefix = (logits_key,) if isinstance(logits_key, str) else tuple(logits_key)
         self.discrete_heads = tuple(discrete_heads)
         self.in_keys = [prefix + ("translation",)] + [prefix + (h,) for h in self.discrete_heads]
+        self.bounds_key = (bounds_key,) if isinstance(bounds_key, str) else tuple(bounds_key)
+        self.reads_bounds = (tau_cm is not None or search_size_cm is not None) and (
+            voxel_size_cm is None
+        )
+        if self.reads_bounds:
+            self.in_keys.append(self.bounds_key)
         self.out_keys = [
             ("action_index", "translation"),
             ("action_index", "greedy_translation"),
@@ -713,13 +1138,39 @@ class UncertaintyAwareSelector(TensorDictModuleBase):
                 f"translation grid {tuple(logits.shape[-3:])} does not match the selector's "
                 f"grid_size {self.grid_size}; build the selector with the actor's voxel size"
             )
-        out = select_voxel(logits, self.method, self.tau, self.distance, **self.sparse_kwargs)
+        voxel_size = self.voxel_size_cm
+        if self.reads_bounds:
+            bounds = tensordict.get(self.bounds_key, None)
+            if bounds is None:
+                raise ValueError(
+                    f"tau_cm / search_size_cm need the voxel size: the tensordict has no "
+                    f"{self.bounds_key} (scene bounds in metres, [*B, 6]); pass "
+                    "voxel_size_cm= to the selector or give tau / search_size in voxels"
+                )
+            voxel_size = voxel_size_from_bounds(bounds, tuple(logits.shape[-3:]))
+        out = select_voxel(
+            logits,
+            self.method,
+            self.tau,
+            self.distance,
+            voxel_size_cm=voxel_size,
+            **self.select_kwargs,
+        )
         tensordict.set(self.out_keys[0], out.index)
         tensordict.set(self.out_keys[1], out.greedy_index)
         tensordict.set(self.out_keys[2], out.score)
-        for key, head in zip(self.in_keys[1:], self.discrete_heads):
+        for key, head in zip(self.in_keys[1 : 1 + len(self.discrete_heads)], self.discrete_heads):
             tensordict.set(("action_index", head), tensordict.get(key).argmax(-1))
         return tensordict
 
     def extra_repr(self) -> str:
-        return f"method={self.method!r}, tau={self.tau}, distance={self.distance!r}"
+        tau = f"tau_cm={self.tau_cm}" if self.tau_cm is not None else f"tau={self.tau}"
+        extra = ""
+        if self.method == "restricted":
+            extra = f", beta={self.select_kwargs['beta']}"
+        elif self.method == "region":
+            extra = (
+                f", region_threshold={self.select_kwargs['region_threshold']}, "
+                f"connectivity={self.select_kwargs['connectivity']}"
+            )
+        return f"method={self.method!r}, {tau}, distance={self.distance!r}{extra}"
