@@ -50,6 +50,10 @@ __all__ = [
 
 POLICY_FORMAT = 1
 """Version of the policy-checkpoint layout written by :func:`export_policy`."""
+RUN_POLICY = "policy.pt"
+"""The policy file a training run exports into its run directory."""
+RUN_CHECKPOINT = "checkpoint.pt"
+"""The training checkpoint a run keeps in its run directory (what ``resume`` reads)."""
 TRAINING_FORMAT = 1
 """Version of the training-checkpoint layout (:func:`load_training_checkpoint`)."""
 TRAINING_KEYS = ("format", "model", "optimizer", "step", "config", "encoder", "rng")

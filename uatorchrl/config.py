@@ -33,6 +33,7 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from uatorchrl.errors import ConfigError
+from uatorchrl.modules.selector import DEFAULT_TAU
 
 __all__ = [
     "CONFIG_DIR",
@@ -78,7 +79,9 @@ class SelectorConfig:
         "over voxels with p >= beta * max p; region: most probable voxel of the heaviest region",
         "exact",
     )
-    tau: float = _help("neighbourhood radius in voxels (5.0: the authors' released setting)", 5.0)
+    tau: float = _help(
+        "neighbourhood radius in voxels (5.0: the authors' released setting)", DEFAULT_TAU
+    )
     distance: str = _help("euclidean: |a - a'| < tau; squared: |a - a'|^2 < tau", "euclidean")
     search_size: float | None = _help("Algorithm 2's search box side D (voxels)", None)
     beta: float = _help(

@@ -22,9 +22,9 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["plot_learning_curve", "read_scalars"]
+from uatorchrl.checkpoint import RUN_POLICY
 
-POLICY = "policy.pt"
+__all__ = ["plot_learning_curve", "read_scalars"]
 
 
 def read_scalars(out: str | os.PathLike) -> dict[str, list[tuple[int, float]]]:
@@ -53,7 +53,7 @@ def plot_learning_curve(out: str | os.PathLike, title: str = "") -> Path:
     s = read_scalars(out)
     if not title:
         meta = {}
-        policy = Path(out) / POLICY
+        policy = Path(out) / RUN_POLICY
         if policy.is_file():
             meta = torch.load(policy, map_location="cpu", weights_only=False).get("metadata", {})
         title = f"{Path(out).name}: {meta.get('steps', '?')} steps, batch {meta.get('batch', '?')}"

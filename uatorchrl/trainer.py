@@ -33,6 +33,8 @@ import torch
 from tensordict import LazyStackedTensorDict
 
 from uatorchrl.checkpoint import (
+    RUN_CHECKPOINT,
+    RUN_POLICY,
     TRAINING_FORMAT,
     CheckpointError,
     atomic_save,
@@ -58,8 +60,8 @@ from uatorchrl.training import (
 
 __all__ = ["CHECKPOINT", "POLICY", "load_keyframes", "model_config", "snapshot_steps", "train"]
 
-CHECKPOINT = "checkpoint.pt"
-POLICY = "policy.pt"
+CHECKPOINT = RUN_CHECKPOINT
+POLICY = RUN_POLICY
 
 
 def model_config(cfg: TrainConfig) -> VoxelActorConfig:
