@@ -27,6 +27,8 @@ from uatorchrl.data.demos import (
     load_demos,
     load_episodes,
     load_manifest,
+    manifest_table,
+    reference_failures,
 )
 from uatorchrl.data.recorder import ExpertEpisode, replay_episode
 from uatorchrl.data.splits import (
@@ -38,6 +40,7 @@ from uatorchrl.data.splits import (
     split_of_seed,
     split_seeds,
 )
+from uatorchrl.errors import ConfigError
 
 torch.set_num_threads(1)
 
@@ -262,6 +265,47 @@ def test_failed_experts_are_skipped_and_listed(demo_root, env, tmp_path, monkeyp
     _stub_replay(monkeypatch)
     with pytest.raises(DemoGenerationError, match=r"only 2 of 5 .*max_attempts=4"):
         generate_demos(root, TASK, SPLIT, 5, env=env, max_attempts=4, progress=False)
+
+
+def test_known_failures_of_a_reference_manifest_are_not_run_again(
+    demo_root, env, tmp_path, monkeypatch
+):
+    template = load_episodes(demo_root[0], TASK, SPLIT)[0]
+    first, calls = tmp_path / "first", []
+    monkeypatch.setattr(
+        demos_mod, "record_expert_episode", _stub_recorder(template, fail={BASE + 1}, calls=calls)
+    )
+    _stub_replay(monkeypatch, fail={BASE + 2})
+    generate_demos(first, TASK, SPLIT, 2, env=env, progress=False)
+    assert calls == [BASE, BASE + 1, BASE + 2, BASE + 3]
+    known = reference_failures(first / "manifest.json", TASK, SPLIT)
+    assert set(known) == {BASE + 1, BASE + 2}
+    assert known[BASE + 2].startswith("replay failed")
+
+    # regenerating from the reference runs only its kept seeds; the skips keep their reasons
+    again, calls = tmp_path / "again", []
+    monkeypatch.setattr(
+        demos_mod, "record_expert_episode", _stub_recorder(template, fail=set(), calls=calls)
+    )
+    _stub_replay(monkeypatch)
+    summary = generate_demos(again, TASK, SPLIT, 2, env=env, progress=False, known_failures=known)
+    assert calls == [BASE, BASE + 3]
+    assert summary.kept == [BASE, BASE + 3] and summary.skipped == [BASE + 1, BASE + 2]
+    entry = load_manifest(again)["tasks"][TASK]["splits"][SPLIT]
+    reason = entry["skipped"][str(BASE + 2)]["reason"]
+    assert reason.startswith("replay failed") and reason.endswith("[not re-run]")
+    assert "| 2 | 4 | 1 | 1 |" in manifest_table(load_manifest(again))
+    # the tag is not doubled when a regenerated manifest is the next reference
+    assert reference_failures(again / "manifest.json", TASK, SPLIT) == known
+    # a seed the reference kept but that fails now is skipped as usual; the next seed fills in
+    third, calls = tmp_path / "third", []
+    monkeypatch.setattr(
+        demos_mod, "record_expert_episode", _stub_recorder(template, fail={BASE + 3}, calls=calls)
+    )
+    summary = generate_demos(third, TASK, SPLIT, 2, env=env, progress=False, known_failures=known)
+    assert calls == [BASE, BASE + 3, BASE + 4] and summary.kept == [BASE, BASE + 4]
+    with pytest.raises(ConfigError, match="reference manifest .* not found"):
+        reference_failures(tmp_path / "none.json", TASK, SPLIT)
 
 
 def test_failed_replays_are_skipped_and_listed(demo_root, env, tmp_path, monkeypatch):

@@ -114,3 +114,64 @@ def test_three_strategies_pick_different_voxels_on_a_multimodal_grid():
     assert 2 <= b[0] < 4 and 12 <= b[1] < 14 and 2 <= b[2] < 4
     c = picked["ua-calibrated"]
     assert all(9 <= x <= 13 for x in c)  # a voxel whose whole neighbourhood lies in C
+
+
+class _PoseLogitsActor(VoxelActor):
+    """Fixed translation logits plus rotation / gripper / collision logits peaked at given bins
+    (so the executed pose is fully chosen by the test)."""
+
+    def __init__(self, translation: torch.Tensor, rotation: torch.Tensor) -> None:
+        super().__init__(TINY)
+        self.translation, self.rotation = translation, rotation
+
+    def forward(self, td):
+        b = td.batch_size
+        rot = torch.full((3, TINY.rotation_bins), -10.0)
+        rot[torch.arange(3), self.rotation] = 10.0
+        td.set(("logits", "translation"), self.translation.expand(*b, 16, 16, 16).clone())
+        td.set(("logits", "rotation"), rot.expand(*b, 3, TINY.rotation_bins).clone())
+        td.set(("logits", "gripper"), torch.tensor([-5.0, 5.0]).expand(*b, 2).clone())  # open
+        td.set(("logits", "collision"), torch.tensor([-5.0, 5.0]).expand(*b, 2).clone())  # ignore
+        return td
+
+
+def test_env_executes_the_chosen_voxel_not_the_argmax(pickcube_env):
+    """On a heatmap whose neighbourhood winner is not its argmax, the TCP after the move sits at
+    the chosen voxel's centre -- computed here from the scene bounds, not by the decoder."""
+    from uatorchrl.modules.decoder import encode_action
+
+    env = pickcube_env
+    start = env.reset(TensorDict(episode_seed=torch.tensor([3])))
+    tcp, bounds = start["observation", "tcp_pose"], start["observation", "scene_bounds"]
+    stay = torch.cat([tcp, torch.tensor([1.0, 1.0])])
+    here = encode_action(stay, bounds, 16)
+    i, j, k = here["translation"].tolist()
+    # A: one voxel at logit 3 two voxels to +y; B: a 2x2x2 block at 2.5 two to four voxels to
+    # -y, one below. tau = 2 (the 3x3x3 ball): mass near A e^3 = 20.1 < near B 8 e^2.5 = 97.5.
+    z = torch.full((16, 16, 16), -20.0)
+    z[i, j + 2, k] = 3.0
+    z[i : i + 2, j - 4 : j - 2, k - 1 : k + 1] = 2.5
+    actor = _PoseLogitsActor(z, here["rotation"])
+    lo, hi = bounds[:3].double(), bounds[3:].double()
+    size = (hi - lo) / 16
+    for strategy in ("greedy", "ua-uncalibrated"):
+        obs = env.reset(TensorDict(episode_seed=torch.tensor([3])))
+        td = make_policy(actor, strategy, tau=2.0)(obs.clone())
+        chosen = td["action_index", "translation"]
+        argmax = torch.tensor([i, j + 2, k])
+        if strategy == "greedy":
+            assert chosen.tolist() == argmax.tolist()
+        else:
+            assert chosen.tolist() != argmax.tolist()
+            assert i <= chosen[0] < i + 2 and j - 4 <= chosen[1] < j - 2
+            assert k - 1 <= chosen[2] < k + 1
+        centre = lo + (chosen.double() + 0.5) * size
+        assert torch.allclose(td["action"][:3].double(), centre, atol=1e-6)
+        out = env.step(td)["next"]
+        assert not out["planning_failed"].item()
+        reached = out["observation", "tcp_pose"][:3].double()
+        # the planner's screw motion plus pd_joint_pos tracking without refine steps: within
+        # 1 cm of the centre (measured on seed 3: 3.9 mm for the argmax, 6.9 mm for the chosen voxel),
+        # inside the chosen voxel (5.3 cm wide) and far from the argmax's
+        assert (reached - centre).norm() < 1e-2, (strategy, reached, centre)
+        assert ((reached - lo) / size).floor().long().tolist() == chosen.tolist()

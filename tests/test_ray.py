@@ -71,6 +71,11 @@ def _table(results):
     }
 
 
+def _digests(results):
+    """Per seed, the hash of every executed action, reached TCP pose and rendered cloud."""
+    return {r["seed"]: r["digest"] for r in results}
+
+
 @pytest.fixture(scope="module")
 def cluster():
     if ray.is_initialized():
@@ -97,7 +102,8 @@ def test_ray_gives_the_local_per_seed_outcomes(cluster, expert_actions):
     k = len(expert_actions)
     policy = SeedScriptedPolicy({EXPERT: expert_actions}, unreachable=[UNREACHABLE])
     seeds = [EXPERT, UNREACHABLE, STAY]
-    local = _table(run_episodes(TASK, policy, seeds, max_keyframes=k))
+    local_res = run_episodes(TASK, policy, seeds, max_keyframes=k)
+    local = _table(local_res)
     # three different outcomes, so a worker playing the wrong seed would show
     assert local == {
         EXPERT: (True, k, 0, False),
@@ -116,6 +122,8 @@ def test_ray_gives_the_local_per_seed_outcomes(cluster, expert_actions):
             on_episode=seen.append,
         )
         assert _table(res) == local, f"{workers} Ray worker(s)"
+        # bit-identical episodes in other processes, whichever worker played which seed
+        assert _digests(res) == _digests(local_res), f"{workers} Ray worker(s)"
         assert len(res) == len(seeds) and seen == res
         assert all(r["task"] == TASK for r in res)
 

@@ -13,9 +13,10 @@ import torch
 from uatorchrl.checkpoint import CheckpointError, export_policy, load_actor
 from uatorchrl.cli import run
 from uatorchrl.config import EvaluateConfig, load_config
-from uatorchrl.data.demos import generate_demos
+from uatorchrl.data.demos import first_episodes, generate_demos, load_demos
 from uatorchrl.errors import ConfigError
 from uatorchrl.evaluation.evaluate import resolve
+from uatorchrl.evaluation.store import read_keyframes, sha256_file
 from uatorchrl.modules import TemperatureScaler, VoxelActor, VoxelActorConfig
 from uatorchrl.modules.instruction import WordEmbeddingEncoder
 
@@ -81,9 +82,22 @@ def test_calibrate_and_sweep_smoke(tiny_checkpoint, calib_demos, tmp_path):
     code = run("sweep", argv + ["episodes=3", "folds=3", "taus=[2,5]", f"out={sel}"])
     assert code == 0
     res = json.loads(sel.read_text())
-    assert res["chosen"]["tau"] in (2.0, 5.0)
     assert [c["method"] for c in res["candidates"]] == ["greedy", "exact", "exact"]
-    assert all(0.0 <= c["hit_rate"] <= 1.0 for c in res["candidates"])
+    # folds split the 3 episodes, so each of their keyframes is held out exactly once
+    n_kf = first_episodes(load_demos(calib_demos, TASK, "calib"), 3)[0].batch_size[0]
+    for c in res["candidates"]:
+        assert c["hit_rate"] == pytest.approx(sum(c["per_task"].values()) / len(c["per_task"]))
+        hit = c["per_task"][TASK] * n_kf
+        assert hit == pytest.approx(round(hit), abs=1e-9)
+    # the chosen one: the best non-greedy hit rate, ties (to 6 decimals) to the smaller tau
+    best = min(res["candidates"][1:], key=lambda c: (-round(c["hit_rate"], 6), c["tau"]))
+    assert res["chosen"] == {
+        "tau": best["tau"],
+        "distance": best["distance"],
+        "selection": best["method"],
+    }
+    assert res["best_hit_rate"] == best["hit_rate"]
+    assert res["greedy_hit_rate"] == res["candidates"][0]["hit_rate"]
 
 
 @pytest.mark.sim
@@ -115,6 +129,20 @@ def test_evaluate_smoke_resume_and_errors(tiny_checkpoint, tmp_path, capsys):
     assert res["per_task"][TASK]["greedy"]["episodes"] == 2
     assert "ua-calibrated - greedy" in res["comparisons"]
     assert (out / "figure2.png").is_file() and (out / "results.csv").is_file()
+
+    # the keyframe log: one line per keyframe of every episode, tagged like its episode
+    kfs = read_keyframes(out, rows)
+    assert [(k["strategy"], k["seed"]) for k in kfs] == [(r["strategy"], r["seed"]) for r in rows]
+    for k in kfs:
+        assert k["keyframe"] == 0 and k["signal_temperatures_sha256"] == sha256_file(temps)
+        moved = sum((a - b) ** 2 for a, b in zip(k["chosen_voxel"], k["argmax_voxel"])) ** 0.5
+        assert k["moved_voxels"] == pytest.approx(moved, abs=1e-5)
+        if k["strategy"] == "greedy":
+            assert k["chosen_voxel"] == k["argmax_voxel"]
+        # T = 2 flattens the heatmap: calibrated max prob below the raw one, entropy above
+        assert k["calibrated/max_prob"] < k["max_prob"]
+        assert k["calibrated/entropy"] > k["entropy"]
+        assert 0 < k["confidence/translation"] == pytest.approx(k["max_prob"])
 
     # resume: a torn last line is dropped and only that episode runs again
     text = (out / "episodes.jsonl").read_text().splitlines()

@@ -55,11 +55,13 @@ def run_demos(cfg: DemosConfig) -> None:
     """Record (or resume) expert demonstrations; one summary line per task."""
     import torch
 
-    from uatorchrl.data.demos import generate_demos
+    from uatorchrl.data.demos import generate_demos, reference_failures
     from uatorchrl.envs.tasks import resolve_tasks
 
     torch.set_num_threads(1)  # torch's threads compete with the software renderer
+    ref = cfg.reference_manifest
     for task in resolve_tasks(cfg.tasks):
+        known = reference_failures(ref, task, cfg.split) if ref else None
         summary = generate_demos(
             cfg.out,
             task,
@@ -70,6 +72,7 @@ def run_demos(cfg: DemosConfig) -> None:
             allow_version_mismatch=cfg.allow_version_mismatch,
             verify_replay=cfg.verify_replay,
             progress=cfg.progress,
+            known_failures=known,
         )
         print(summary, flush=True)
 

@@ -154,6 +154,9 @@ class DemosConfig:
         "add episodes to a split recorded with other package versions", False
     )
     progress: bool = _help("progress bars", True)
+    reference_manifest: str | None = _help(
+        "an earlier generation's manifest.json: its skipped seeds are not run again", None
+    )
 
 
 @dataclass

@@ -9,8 +9,8 @@ paper's three deployment strategies:
 
 The policy reads the env's observation keys (point cloud, proprio, scene bounds, instruction,
 task) and writes ``"action"`` (and the intermediate keys: ``"voxel_grid"``, ``("logits", h)``,
-``("scaled_logits", h)``, ``("action_index", h)``, ``"neighbourhood_score"``). Every stage is
-deterministic.
+``("scaled_logits", h)``, ``("action_index", h)``, ``"neighbourhood_score"``, ``("signals", ...)``).
+Every stage is deterministic.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ from tensordict.nn import TensorDictSequential
 from uatorchrl.modules.actor import VoxelActor
 from uatorchrl.modules.decoder import KeyframeActionDecoder
 from uatorchrl.modules.selector import UncertaintyAwareSelector
+from uatorchrl.modules.signals import UncertaintySignals
 from uatorchrl.modules.temperature import TemperatureScaler
 from uatorchrl.modules.voxelizer import Voxelizer
 
@@ -34,6 +35,7 @@ def make_policy(
     strategy: Strategy = "ua-calibrated",
     *,
     scaler: TemperatureScaler | None = None,
+    signals: bool = True,
     tau: float | None = None,
     distance: str = "euclidean",
     selection: Literal["exact", "sparse", "restricted", "region"] = "exact",
@@ -45,7 +47,10 @@ def make_policy(
         actor: a (pre-trained) :class:`~uatorchrl.modules.actor.VoxelActor`; put in eval mode.
         strategy: ``"greedy"``, ``"ua-uncalibrated"`` or ``"ua-calibrated"``.
         scaler: the fitted temperatures; required for ``"ua-calibrated"`` (it is made strict, so
-            a task without a temperature is an error rather than a silent T = 1).
+            a task without a temperature is an error rather than a silent T = 1). Given to the
+            other strategies, it changes no action: it only feeds the calibrated signals.
+        signals: append :class:`~uatorchrl.modules.signals.UncertaintySignals` (the per-keyframe
+            log's ``("signals", ...)`` keys) after the selector.
         tau, distance: the neighbourhood (see :func:`~uatorchrl.modules.selector.select_voxel`);
             ``tau=None``: 5.0 voxels, or ``tau_cm=`` in ``selector_kwargs``.
         selection: ``"exact"`` (Algorithm 1), ``"sparse"`` (Algorithm 2), ``"restricted"``
@@ -64,7 +69,7 @@ def make_policy(
         >>> actor = VoxelActor.from_config(VoxelActorConfig(voxels=8, patch=4, feat_dim=8,
         ...     n_latents=4, latent_dim=16, depth=1, heads=2))
         >>> [type(m).__name__ for m in make_policy(actor, "greedy").module]
-        ['Voxelizer', 'VoxelActor', 'UncertaintyAwareSelector', 'KeyframeActionDecoder']
+        ['Voxelizer', 'VoxelActor', 'UncertaintyAwareSelector', 'UncertaintySignals', 'KeyframeActionDecoder']
     """
     if strategy not in STRATEGIES:
         raise ValueError(f"unknown strategy {strategy!r}; choose one of {STRATEGIES}")
@@ -78,9 +83,10 @@ def make_policy(
                 "strategy 'ua-calibrated' needs the fitted temperatures: pass scaler="
                 "TemperatureScaler.load('<temperatures.json>') (`uatorchrl calibrate` writes it)"
             )
-        scaler.strict = True
-        modules.append(scaler)
         logits_key = "scaled_logits"
+    if scaler is not None:
+        scaler.strict = True
+        modules.append(scaler)  # the other strategies select on the raw logits
     method = "greedy" if strategy == "greedy" else selection
     modules.append(
         UncertaintyAwareSelector(
@@ -92,5 +98,7 @@ def make_policy(
             **selector_kwargs,
         )
     )
+    if signals:
+        modules.append(UncertaintySignals())
     modules.append(KeyframeActionDecoder(cfg.voxels, cfg.rotation_bins))
     return TensorDictSequential(*modules)

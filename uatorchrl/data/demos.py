@@ -650,6 +650,7 @@ def generate_demos(
     allow_version_mismatch: bool = False,
     verify_replay: bool = True,
     progress: bool = True,
+    known_failures: Mapping[int, str] | None = None,
 ) -> DemoSummary:
     """Record ``episodes`` successful expert episodes of ``task`` into ``root/<task>/<split>/``.
 
@@ -677,6 +678,11 @@ def generate_demos(
             on PegInsertionSide-v1 and PlugCharger-v1 about 1 in 4 expert successes does not
             replay). Failed replays are listed as skipped with the reason ``"replay failed"``.
         progress: show a tqdm progress bar.
+        known_failures: seed -> reason for seeds an earlier generation of the same split
+            skipped (:func:`reference_failures` reads them from its manifest). They are not run
+            again but listed as skipped with that reason (tagged ``[not re-run]``), so
+            regenerating a dataset costs only its kept seeds; a seed that succeeded before and
+            fails now is skipped as usual and the next seeds fill in.
 
     Returns:
         A :class:`DemoSummary` (kept/attempted seeds, s/episode, keyframes/episode).
@@ -717,6 +723,10 @@ def generate_demos(
                 bar.update(1)
                 continue
             if seed in skipped_before:
+                skipped.append(seed)
+                continue
+            if known_failures and seed in known_failures:
+                writer.skip_episode(seed, f"{known_failures[seed]} [not re-run]", record_s=0.0)
                 skipped.append(seed)
                 continue
             if env is None:
@@ -781,6 +791,33 @@ def generate_demos(
             "more seeds."
         )
     return summary
+
+
+def reference_failures(manifest: str | os.PathLike | Mapping[str, Any], task: str, split: str):
+    """The seeds an earlier generation skipped, ``{seed: reason}``, from its ``manifest.json``
+    (a path or the loaded dict); ``{}`` when it has no such task or split.
+
+    A reason already tagged ``[not re-run]`` keeps a single tag.
+
+    Examples:
+        >>> m = {"tasks": {"T": {"splits": {"train": {"skipped": {
+        ...     "4": {"reason": "expert failed (0 planner failures)"}}}}}}}
+        >>> reference_failures(m, "T", "train")
+        {4: 'expert failed (0 planner failures)'}
+        >>> reference_failures(m, "T", "calib")
+        {}
+    """
+    if not isinstance(manifest, Mapping):
+        path = Path(manifest)
+        if not path.is_file():
+            raise ConfigError(f"reference manifest {path} not found; give a demos manifest.json")
+        manifest = json.loads(path.read_text())
+    entry = manifest.get("tasks", {}).get(task, {}).get("splits", {}).get(split, {})
+    out = {}
+    for seed, info in entry.get("skipped", {}).items():
+        reason = str(info.get("reason", "skipped")).replace(" [not re-run]", "")
+        out[int(seed)] = reason
+    return out
 
 
 # ---------------------------------------------------------------------- loading

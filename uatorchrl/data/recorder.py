@@ -29,6 +29,7 @@ from tensordict import TensorDict
 from torchrl.envs.utils import step_mdp
 
 from uatorchrl.envs.keyframe_env import ManiSkillKeyframeEnv
+from uatorchrl.envs.planner_seed import planning_seed, seed_motion_planner
 
 
 @dataclass
@@ -177,6 +178,8 @@ def record_expert_episode(env: ManiSkillKeyframeEnv, seed: int) -> ExpertEpisode
     recorder = _Recorder(env)
     original = module.PandaArmMotionPlanningSolver
     module.PandaArmMotionPlanningSolver = _recording_solver_class(recorder)
+    # the expert's RRTConnect and IK restarts sample: seeded, a seed records the same episode
+    seed_motion_planner(planning_seed(seed, 0))
     try:
         with contextlib.redirect_stdout(io.StringIO()):
             solve(_NoResetEnv(env.unwrapped), seed=seed, debug=False, vis=False)

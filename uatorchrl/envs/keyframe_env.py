@@ -6,7 +6,8 @@ has no ManiSkill wrapper (pytorch/rl#2736); :class:`ManiSkillKeyframeEnv` provid
 
 Per step (one keyframe), with mplib through ManiSkill's Panda motion-planning solver:
 
-1. plan a screw motion to the target TCP pose, falling back to RRTConnect; with
+1. plan a screw motion to the target TCP pose, falling back to RRTConnect (its sampling seeded
+   from the episode seed and keyframe index, :mod:`uatorchrl.envs.planner_seed`); with
    ``ignore_collisions = 0`` the planner sees the scene's point cloud (robot, floor, shown goal
    markers and the gripper's surroundings removed) as obstacles;
 2. execute the plan, then open or close the gripper (6 low-level steps, as the solutions do);
@@ -49,6 +50,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
 
+from uatorchrl.envs.planner_seed import planning_seed, seed_motion_planner
 from uatorchrl.envs.tasks import TaskSpec, get_task
 
 ACTION_DIM = 9
@@ -468,6 +470,9 @@ class ManiSkillKeyframeEnv(EnvBase):
                 planner.add_collision_pts(pts)
                 planner.use_point_cloud = True
         pose = sapien.Pose(p=p.astype(np.float32), q=q.astype(np.float32))
+        # RRTConnect and mplib's IK restarts sample: seeded per keyframe, an episode reproduces
+        # whatever ran before it in this process
+        seed_motion_planner(planning_seed(self._episode_seed, self._keyframe))
         with contextlib.redirect_stdout(io.StringIO()):  # the solver prints planner statuses
             res = planner.move_to_pose_with_screw(pose, refine_steps=self.refine_steps)
             if isinstance(res, int) and res == -1:

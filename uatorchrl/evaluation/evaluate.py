@@ -3,8 +3,10 @@
 :func:`evaluate` runs every ``(task, strategy)`` of an
 :class:`~uatorchrl.config.EvaluateConfig` on the same test seeds (paired) through TorchRL
 collectors (:func:`~uatorchrl.evaluation.rollout.run_episodes`), appends each finished episode to
-``<out>/episodes.jsonl`` with its fingerprint (:mod:`uatorchrl.evaluation.store`), skips what an
-earlier run of the same settings finished, and rewrites the report
+``<out>/episodes.jsonl`` with its fingerprint (:mod:`uatorchrl.evaluation.store`) and its
+keyframes to ``<out>/keyframes.jsonl`` (the uncertainty signals of every keyframe; with a
+temperature file that covers the tasks, every strategy logs the calibrated signals too), skips
+what an earlier run of the same settings finished, and rewrites the report
 (:func:`~uatorchrl.evaluation.report.summarise`) after every block.
 
 Examples:
@@ -32,6 +34,7 @@ from uatorchrl.errors import ConfigError
 from uatorchrl.evaluation.report import summarise
 from uatorchrl.evaluation.store import (
     EPISODES_FILE,
+    KEYFRAMES_FILE,
     EpisodeLog,
     current_rows,
     fingerprint,
@@ -153,6 +156,15 @@ def resolve(cfg: EvaluateConfig) -> dict[str, Any]:
         )
     temps = cfg.temperatures or str(ckpt_path.parent / "calibration" / "temperatures.json")
     temps_sha = None
+    # the calibrated signals of the keyframe log, for every strategy, when the file covers the
+    # tasks (they change no action, so no greedy fingerprint depends on them)
+    signal_sha = None
+    if Path(temps).is_file():
+        try:
+            if all(t in TemperatureScaler.load(temps).tasks for t in tasks):
+                signal_sha = sha256_file(temps)
+        except (ValueError, KeyError, json.JSONDecodeError):
+            signal_sha = None  # unreadable here; ua-calibrated (if asked) reports it below
     if "ua-calibrated" in strategies:
         if not Path(temps).is_file():
             raise ConfigError(
@@ -173,6 +185,7 @@ def resolve(cfg: EvaluateConfig) -> dict[str, Any]:
         "checkpoint_sha256": sha256_file(ckpt_path),
         "temperatures": temps,
         "temperatures_sha256": temps_sha,
+        "signal_temperatures_sha256": signal_sha,
         "tasks": tasks,
         "strategies": strategies,
         "episodes": cfg.episodes,
@@ -233,10 +246,11 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
     actor, _ = load_actor(run["checkpoint"])
     scaler = (
         TemperatureScaler.load(run["temperatures"])
-        if "ua-calibrated" in run["strategies"]
+        if "ua-calibrated" in run["strategies"] or run["signal_temperatures_sha256"]
         else None
     )
     log = EpisodeLog(out / EPISODES_FILE)
+    kf_log = EpisodeLog(out / KEYFRAMES_FILE)
     bar = tqdm(total=n_all, initial=n_all - n_todo, disable=not run["progress"], desc="episodes")
     extra = dict(run["selector_extra"] or {})
     # search_size_cm, when set, replaces search_size (the selector refuses both)
@@ -263,7 +277,12 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
             t0 = time.perf_counter()
 
             def record(res: dict[str, Any], strategy: str = strategy) -> None:
+                keyframes = res.pop("keyframe_log", [])
                 row = {"strategy": strategy, "fingerprint": fingerprint(run, strategy), **res}
+                tag = {k: row[k] for k in ("task", "strategy", "seed", "fingerprint")}
+                tag["signal_temperatures_sha256"] = run["signal_temperatures_sha256"]
+                # the keyframes first: an episode line always has its keyframe block before it
+                kf_log.write_many([{**tag, **k} for k in keyframes])
                 log.write(row)
                 rows.append(row)
 
@@ -293,6 +312,7 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
     finally:
         bar.close()
         log.close()
+        kf_log.close()
     result = summarise(run, rows, out)
     if run["logger"]:
         log_results(result, make_logger(run["logger"], out, exp_name="evaluation"))

@@ -45,6 +45,7 @@ Examples:
 from __future__ import annotations
 
 import functools
+import hashlib
 import re
 import time
 import warnings
@@ -66,6 +67,36 @@ BACKENDS = ("local", "ray")
 _RAY_INSTALL = 'pip install -e ".[ray]"'
 
 _CHANGED_KEYS = (("action_index", "translation"), ("action_index", "greedy_translation"))
+_SIGNAL_PROBE = ("signals", "max_prob")
+_DIGEST_KEYS = (
+    "action",
+    ("next", "observation", "tcp_pose"),
+    ("next", "observation", "point_cloud", "xyz"),
+    ("next", "observation", "point_cloud", "rgb"),
+)
+"""What an episode's ``digest`` hashes per keyframe: the executed action, the TCP pose it
+reached and the rendered cloud after it -- equal digests mean bit-identical episodes."""
+
+
+def _keyframe_rows(rows: TensorDictBase) -> list[dict[str, Any]]:
+    """One dict per frame of a ``[T]`` batch: the voxels, the selector's score, every
+    ``("signals", ...)`` value (nested keys joined with ``/``) and the planning failure."""
+    n = rows.shape[0]
+    cols: dict[str, list] = {
+        "argmax_voxel": rows.get(_CHANGED_KEYS[1]).reshape(n, 3).tolist(),
+        "chosen_voxel": rows.get(_CHANGED_KEYS[0]).reshape(n, 3).tolist(),
+        "neighbourhood_score": rows.get("neighbourhood_score").reshape(n).tolist(),
+        "planning_failed": [bool(x) for x in rows["next", "planning_failed"].reshape(n).tolist()],
+    }
+    sig = rows.get("signals")
+    for key in sig.keys(include_nested=True, leaves_only=True):
+        name = "/".join((key,) if isinstance(key, str) else key)
+        cols[name] = sig.get(key).reshape(n).float().tolist()
+    out = []
+    for i in range(n):
+        # NaN (a signal without a scaler) becomes None: JSON has no NaN
+        out.append({k: (None if v[i] != v[i] else v[i]) for k, v in cols.items()})
+    return out
 
 
 class EvaluationError(UatorchrlError, RuntimeError):
@@ -107,6 +138,8 @@ class EpisodeFolder:
             batch = batch.unsqueeze(0)
         keys = batch.keys(include_nested=True)
         has_changed = all(k in keys for k in _CHANGED_KEYS)
+        has_signals = has_changed and _SIGNAL_PROBE in keys and "neighbourhood_score" in keys
+        has_digest = all(k in keys for k in _DIGEST_KEYS)
         finished = []
         for w in range(batch.shape[0]):
             rows = batch[w]
@@ -121,16 +154,28 @@ class EpisodeFolder:
                 changed = (a != b).any(-1).tolist()
             else:
                 changed = [False] * len(seeds)
+            frames = _keyframe_rows(rows) if has_signals else None
             for i, seed in enumerate(seeds):
                 key = (w, int(seed))
                 ep = self._open.setdefault(
                     key, {"keyframes": 0, "planning_failures": 0, "changed": 0}
                 )
+                if frames is not None:
+                    ep.setdefault("keyframe_log", []).append(
+                        {"keyframe": ep["keyframes"], **frames[i]}
+                    )
+                if has_digest:
+                    h = ep.setdefault("_digest", hashlib.sha256())
+                    for k in _DIGEST_KEYS:
+                        h.update(rows[i].get(k).contiguous().numpy().tobytes())
                 ep["keyframes"] += 1
                 ep["planning_failures"] += int(failed[i])
                 ep["changed"] += int(changed[i])
                 if done[i]:
                     del self._open[key]
+                    h = ep.pop("_digest", None)
+                    if h is not None:
+                        ep["digest"] = h.hexdigest()[:16]
                     s = int(seed)
                     if s in self.wanted and s not in self.done:
                         self.done.add(s)
@@ -350,7 +395,12 @@ def run_episodes(
     Returns:
         Results ``{"task", "seed", "success", "truncated", "keyframes", "planning_failures",
         "changed", "elapsed_seconds"}`` (``elapsed_seconds``: since the collector started) in
-        the order episodes finished; one per seed.
+        the order episodes finished; one per seed. A policy that writes ``("signals", ...)``
+        (:func:`uatorchrl.policy.make_policy` does) adds ``"keyframe_log"``: per keyframe, the
+        argmax and chosen voxels, the neighbourhood score, every signal and the planning failure.
+        Envs that return the keyframe env's observation add ``"digest"``: a hash of every
+        executed action, reached TCP pose and rendered cloud (equal digests: bit-identical
+        episodes).
 
     Raises:
         ValueError: repeated seeds or ``workers < 1``; :class:`~uatorchrl.errors.ConfigError`

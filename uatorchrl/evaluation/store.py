@@ -6,6 +6,12 @@ depends on (:data:`FINGERPRINT_KEYS`). Started again, the evaluation reuses the 
 fingerprint, task and seed match and runs only the rest; rows of other settings stay in the file,
 unused (so changing tau re-runs the uncertainty-aware strategies but keeps the greedy episodes).
 
+Beside it, ``<out>/keyframes.jsonl`` holds one line per keyframe of those episodes (argmax and
+chosen voxel, how far the selector moved it, neighbourhood score, max probability and entropy
+raw and calibrated, each head's confidence, planning failure), tagged like the episode. An
+episode's keyframe lines are written, in one block, before its episode line: an episode without
+its episode line runs again and its new block replaces the old one (:func:`read_keyframes`).
+
 Examples:
     >>> import tempfile
     >>> from pathlib import Path
@@ -34,17 +40,20 @@ from typing import Any
 
 __all__ = [
     "EPISODES_FILE",
+    "KEYFRAMES_FILE",
     "FINGERPRINT_KEYS",
     "RUN_FILE",
     "EpisodeLog",
     "current_rows",
     "fingerprint",
     "read_episodes",
+    "read_keyframes",
     "sha256_file",
     "write_run_file",
 ]
 
 EPISODES_FILE = "episodes.jsonl"
+KEYFRAMES_FILE = "keyframes.jsonl"
 RUN_FILE = "run.json"
 FINGERPRINT_KEYS: dict[str, tuple[str, ...]] = {
     "greedy": ("checkpoint_sha256", "split", "max_keyframes", "cameras"),
@@ -117,9 +126,7 @@ def current_rows(run: dict[str, Any], rows: list[dict[str, Any]]) -> list[dict[s
     return list(keep.values())
 
 
-def read_episodes(out: Path) -> list[dict[str, Any]]:
-    """The episodes already in ``<out>/episodes.jsonl`` (a torn last line is ignored)."""
-    path = Path(out) / EPISODES_FILE
+def _read_jsonl(path: Path) -> list[dict[str, Any]]:
     rows = []
     if path.is_file():
         for line in path.read_text().splitlines():
@@ -128,6 +135,45 @@ def read_episodes(out: Path) -> list[dict[str, Any]]:
             except json.JSONDecodeError:
                 continue  # an interrupted write; that episode runs again
     return rows
+
+
+def read_episodes(out: Path) -> list[dict[str, Any]]:
+    """The episodes already in ``<out>/episodes.jsonl`` (a torn last line is ignored)."""
+    return _read_jsonl(Path(out) / EPISODES_FILE)
+
+
+_EPISODE_ID = ("task", "strategy", "seed", "fingerprint")
+
+
+def read_keyframes(out: Path, episodes: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The keyframe lines of ``episodes`` (e.g. :func:`current_rows`), in their order.
+
+    Lines are matched to an episode by task, strategy, seed and fingerprint; when an episode ran
+    more than once (it was interrupted before its episode line was written), its last complete
+    block (the lines from its last ``keyframe == 0`` on) is the one returned.
+
+    Examples:
+        >>> import tempfile
+        >>> out = Path(tempfile.mkdtemp())
+        >>> ep = {"task": "T", "strategy": "greedy", "seed": 1, "fingerprint": "f", "keyframes": 2}
+        >>> log = EpisodeLog(out / KEYFRAMES_FILE)
+        >>> log.write_many([{**ep, "keyframe": 0, "max_prob": 0.1}])  # interrupted run
+        >>> log.write_many([{**ep, "keyframe": k, "max_prob": 0.5} for k in (0, 1)])
+        >>> log.close()
+        >>> [(r["keyframe"], r["max_prob"]) for r in read_keyframes(out, [ep])]
+        [(0, 0.5), (1, 0.5)]
+    """
+    blocks: dict[tuple, list[dict[str, Any]]] = {}
+    for r in _read_jsonl(Path(out) / KEYFRAMES_FILE):
+        key = tuple(r.get(k) for k in _EPISODE_ID)
+        if r.get("keyframe") == 0:
+            blocks[key] = []
+        blocks.setdefault(key, []).append(r)
+    out_rows: list[dict[str, Any]] = []
+    for e in episodes:
+        block = blocks.get(tuple(e.get(k) for k in _EPISODE_ID), [])
+        out_rows.extend(block[: e.get("keyframes", len(block))])
+    return out_rows
 
 
 class EpisodeLog:
@@ -147,7 +193,13 @@ class EpisodeLog:
 
     def write(self, row: dict[str, Any]) -> None:
         """Append one row and make it durable before returning."""
-        self._f.write(json.dumps(row) + "\n")
+        self.write_many([row])
+
+    def write_many(self, rows: list[dict[str, Any]]) -> None:
+        """Append rows (one block, one ``fsync``) and make them durable before returning."""
+        if not rows:
+            return
+        self._f.write("".join(json.dumps(r) + "\n" for r in rows))
         self._f.flush()
         os.fsync(self._f.fileno())
 

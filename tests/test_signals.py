@@ -1,0 +1,124 @@
+"""UncertaintySignals against independent references: torch.softmax, scipy's entropy, hand values;
+and the policy: a scaler given to greedy changes no action, only the calibrated signals."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from scipy.stats import entropy as scipy_entropy
+from tensordict import TensorDict
+
+from uatorchrl.modules import TemperatureScaler, VoxelActor, VoxelActorConfig
+from uatorchrl.modules.signals import UncertaintySignals
+from uatorchrl.policy import make_policy
+
+
+def _td(seed: int = 0, batch: int = 3, v: int = 6, scaled_t: float | None = None) -> TensorDict:
+    g = torch.Generator().manual_seed(seed)
+    logits = {
+        "translation": 3 * torch.randn(batch, v, v, v, generator=g),
+        "rotation": torch.randn(batch, 3, 8, generator=g),
+        "gripper": torch.randn(batch, 2, generator=g),
+        "collision": torch.randn(batch, 2, generator=g),
+    }
+    chosen = torch.randint(0, v, (batch, 3), generator=g)
+    greedy = torch.randint(0, v, (batch, 3), generator=g)
+    lo = torch.tensor([-0.3, -0.3, 0.0])
+    bounds = torch.cat([lo, lo + 0.6]).expand(batch, 6)  # 60 cm / v voxels
+    td = TensorDict(
+        {
+            "logits": logits,
+            "action_index": {"translation": chosen, "greedy_translation": greedy},
+            "observation": {"scene_bounds": bounds},
+        },
+        batch_size=[batch],
+    )
+    if scaled_t is not None:
+        td["scaled_logits"] = TensorDict({k: x / scaled_t for k, x in logits.items()}, [batch])
+    return td
+
+
+def test_signals_match_softmax_scipy_and_hand_values():
+    td = _td(scaled_t=2.5)
+    out = UncertaintySignals()(td.clone())
+    v = 6
+    for b in range(3):
+        flat = td["logits", "translation"][b].reshape(-1).double()
+        p = torch.softmax(flat, 0)
+        assert float(out["signals", "max_prob"][b]) == pytest.approx(float(p.max()), rel=1e-5)
+        assert float(out["signals", "entropy"][b]) == pytest.approx(
+            scipy_entropy(p.numpy()), rel=1e-4
+        )
+        pc = torch.softmax(flat / 2.5, 0)
+        assert float(out["signals", "calibrated", "max_prob"][b]) == pytest.approx(
+            float(pc.max()), rel=1e-5
+        )
+        assert float(out["signals", "calibrated", "entropy"][b]) == pytest.approx(
+            scipy_entropy(pc.numpy()), rel=1e-4
+        )
+        # rotation: three independent axes, the confidence of the argmax triple is the product
+        rot = torch.softmax(td["logits", "rotation"][b].double(), -1).amax(-1)
+        assert float(out["signals", "confidence", "rotation"][b]) == pytest.approx(
+            float(rot.prod()), rel=1e-5
+        )
+        grip = torch.softmax(td["logits", "gripper"][b].double(), -1).max()
+        assert float(out["signals", "confidence", "gripper"][b]) == pytest.approx(
+            float(grip), rel=1e-6
+        )
+        d = td["action_index", "translation"][b] - td["action_index", "greedy_translation"][b]
+        moved = math.sqrt(float((d.double() ** 2).sum()))
+        assert float(out["signals", "moved_voxels"][b]) == pytest.approx(moved, abs=1e-6)
+        assert float(out["signals", "moved_cm"][b]) == pytest.approx(moved * 60.0 / v, rel=1e-6)
+    assert out["signals", "confidence", "translation"].equal(out["signals", "max_prob"])
+
+
+def test_signals_without_scaled_logits_are_nan_and_partial_heads():
+    out = UncertaintySignals()(_td())
+    assert out["signals", "calibrated", "max_prob"].isnan().all()
+    assert out["signals", "calibrated", "confidence", "gripper"].isnan().all()
+    assert not out["signals", "max_prob"].isnan().any()
+    td = _td(scaled_t=2.0)
+    del td["scaled_logits", "rotation"]  # a scaler that scaled only some heads
+    out = UncertaintySignals()(td)
+    assert out["signals", "calibrated", "confidence", "rotation"].isnan().all()
+    assert not out["signals", "calibrated", "confidence", "gripper"].isnan().any()
+
+
+def test_uniform_heatmap_hand_values():
+    td = _td(batch=1, v=4)
+    td["logits", "translation"] = torch.zeros(1, 4, 4, 4)
+    out = UncertaintySignals()(td)
+    assert float(out["signals", "max_prob"]) == pytest.approx(1 / 64)
+    assert float(out["signals", "entropy"]) == pytest.approx(math.log(64), rel=1e-6)
+
+
+def test_greedy_with_scaler_changes_no_action():
+    torch.manual_seed(0)
+    cfg = VoxelActorConfig(voxels=8, patch=4, feat_dim=8, n_latents=4, latent_dim=16, depth=1)
+    actor = VoxelActor.from_config(cfg)
+    g = torch.Generator().manual_seed(1)
+    obs = TensorDict(
+        {
+            "observation": {
+                "point_cloud": {
+                    "xyz": torch.rand(1, 500, 3, generator=g),
+                    "rgb": torch.randint(0, 255, (1, 500, 3), generator=g, dtype=torch.uint8),
+                    "valid": torch.ones(1, 500, dtype=torch.bool),
+                },
+                "proprio": torch.zeros(1, 4),
+                "scene_bounds": torch.tensor([[0.0, 0, 0, 1, 1, 1]]),
+            },
+            "language_instruction": ["pick the cube"],
+            "task": ["PickCube-v1"],
+        },
+        batch_size=[1],
+    )
+    scaler = TemperatureScaler(temperatures={"PickCube-v1": 3.0})
+    plain = make_policy(actor, "greedy")(obs.clone())
+    with_t = make_policy(actor, "greedy", scaler=scaler)(obs.clone())
+    assert plain["action"].equal(with_t["action"])
+    assert plain["signals", "calibrated", "max_prob"].isnan().all()
+    assert with_t["signals", "calibrated", "max_prob"] < with_t["signals", "max_prob"]
+    assert with_t["signals", "max_prob"].equal(plain["signals", "max_prob"])

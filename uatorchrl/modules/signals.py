@@ -1,0 +1,140 @@
+"""Per-keyframe uncertainty signals of the deployed policy, for the keyframe log.
+
+The selector decides; this module only measures what the heatmaps said when it did, so that
+later analyses (where does uncertainty-aware selection help, can a failure be predicted) run on
+logged episodes instead of new ones. It runs after the selector and writes, per sample:
+
+* ``("signals", "moved_voxels")`` — Euclidean distance between the chosen and the argmax voxel,
+  in voxels; ``("signals", "moved_cm")`` the same in centimetres (the voxel size from the scene
+  bounds, ``100 * (hi - lo) / V``, mean over axes);
+* ``("signals", "max_prob")``, ``("signals", "entropy")`` — the translation heatmap's largest
+  probability and its entropy (nats), from the raw logits;
+* ``("signals", "confidence", head)`` — each head's probability of its argmax action (the
+  rotation head: the product over its three euler axes, which are independent categoricals);
+* the same three from ``("scaled_logits", ...)`` under ``("signals", "calibrated", ...)``, when
+  a :class:`~uatorchrl.modules.temperature.TemperatureScaler` ran (``NaN`` otherwise), so a
+  greedy episode logs the calibrated view too when a scaler is given.
+
+Probabilities are :func:`~uatorchrl.modules.selector.probabilities` (float32 softmax, as the
+selector sees them); entropy is ``-sum p log p`` from ``log_softmax`` in float32.
+
+Examples:
+    >>> import torch
+    >>> from tensordict import TensorDict
+    >>> td = TensorDict({
+    ...     "logits": {"translation": torch.zeros(1, 4, 4, 4), "rotation": torch.zeros(1, 3, 8),
+    ...                "gripper": torch.tensor([[0.0, 0.0]]), "collision": torch.zeros(1, 2)},
+    ...     "action_index": {"translation": torch.tensor([[0, 0, 2]]),
+    ...                      "greedy_translation": torch.tensor([[0, 0, 0]])},
+    ...     "observation": {"scene_bounds": torch.tensor([[0.0, 0, 0, 0.4, 0.4, 0.4]])},
+    ... }, batch_size=[1])
+    >>> out = UncertaintySignals()(td)
+    >>> round(float(out["signals", "moved_cm"]), 3), round(float(out["signals", "max_prob"]), 4)
+    (20.0, 0.0156)
+    >>> round(float(out["signals", "entropy"]), 4), float(out["signals", "confidence", "gripper"])
+    (4.1589, 0.5)
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+
+from uatorchrl.heads import HEADS, LOGITS_KEY, SCALED_LOGITS_KEY
+from uatorchrl.modules.selector import probabilities
+
+__all__ = ["SIGNALS_KEY", "UncertaintySignals"]
+
+SIGNALS_KEY = "signals"
+
+
+def _translation_stats(logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    p = probabilities(logits)
+    flat = logits.reshape(*logits.shape[:-3], -1).float()
+    logp = torch.log_softmax(flat, -1)
+    entropy = -(logp.exp() * logp).sum(-1)
+    return p.reshape(*p.shape[:-3], -1).amax(-1), entropy
+
+
+def _confidence(head: str, logits: torch.Tensor) -> torch.Tensor:
+    if head == "translation":
+        return probabilities(logits).reshape(*logits.shape[:-3], -1).amax(-1)
+    conf = torch.softmax(logits.float(), -1).amax(-1)
+    return conf.prod(-1) if head == "rotation" else conf
+
+
+class UncertaintySignals(TensorDictModuleBase):
+    """Writes the per-keyframe uncertainty signals (see the module docstring).
+
+    Args:
+        heads: the heads whose confidence is logged.
+        logits_key, scaled_logits_key: where the raw and the temperature-scaled logits live.
+        bounds_key: the scene bounds in metres ``[*B, 6]`` (for ``moved_cm``).
+
+    Examples:
+        >>> sig = UncertaintySignals()
+        >>> sig.out_keys[:3]
+        [('signals', 'moved_voxels'), ('signals', 'moved_cm'), ('signals', 'max_prob')]
+    """
+
+    def __init__(
+        self,
+        heads: tuple[str, ...] = HEADS,
+        *,
+        logits_key: NestedKey = LOGITS_KEY,
+        scaled_logits_key: NestedKey = SCALED_LOGITS_KEY,
+        bounds_key: NestedKey = ("observation", "scene_bounds"),
+    ) -> None:
+        super().__init__()
+        self.heads = tuple(heads)
+        self.raw = (logits_key,) if isinstance(logits_key, str) else tuple(logits_key)
+        self.scaled = (
+            (scaled_logits_key,) if isinstance(scaled_logits_key, str) else tuple(scaled_logits_key)
+        )
+        self.bounds_key = (bounds_key,) if isinstance(bounds_key, str) else tuple(bounds_key)
+        # scaled logits are optional inputs: read with a default, so they are not in_keys
+        self.in_keys = [
+            *(self.raw + (h,) for h in self.heads),
+            ("action_index", "translation"),
+            ("action_index", "greedy_translation"),
+            self.bounds_key,
+        ]
+        names = ["moved_voxels", "moved_cm", "max_prob", "entropy"]
+        self.out_keys = (
+            [(SIGNALS_KEY, n) for n in names]
+            + [(SIGNALS_KEY, "confidence", h) for h in self.heads]
+            + [(SIGNALS_KEY, "calibrated", n) for n in ("max_prob", "entropy")]
+            + [(SIGNALS_KEY, "calibrated", "confidence", h) for h in self.heads]
+        )
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        chosen = tensordict.get(("action_index", "translation")).double()
+        greedy = tensordict.get(("action_index", "greedy_translation")).double()
+        moved = (chosen - greedy).norm(dim=-1)
+        raw_t = tensordict.get(self.raw + ("translation",))
+        bounds = tensordict.get(self.bounds_key).double()
+        grid = torch.tensor(raw_t.shape[-3:], dtype=torch.float64)
+        voxel_cm = (100.0 * (bounds[..., 3:] - bounds[..., :3]) / grid).mean(-1)
+        tensordict.set((SIGNALS_KEY, "moved_voxels"), moved.float())
+        tensordict.set((SIGNALS_KEY, "moved_cm"), (moved * voxel_cm).float())
+        for prefix, out in ((self.raw, ()), (self.scaled, ("calibrated",))):
+            t = tensordict.get(prefix + ("translation",), None)
+            if t is None:
+                nan = torch.full(moved.shape, float("nan"))
+                max_p = entropy = nan
+                conf = {h: nan for h in self.heads}
+            else:
+                max_p, entropy = _translation_stats(t)
+                conf = {}
+                for h in self.heads:
+                    x = tensordict.get(prefix + (h,), None)  # a scaler may scale some heads only
+                    conf[h] = (
+                        torch.full(moved.shape, float("nan")) if x is None else _confidence(h, x)
+                    )
+            tensordict.set((SIGNALS_KEY, *out, "max_prob"), max_p)
+            tensordict.set((SIGNALS_KEY, *out, "entropy"), entropy)
+            for h in self.heads:
+                tensordict.set((SIGNALS_KEY, *out, "confidence", h), conf[h])
+        return tensordict
