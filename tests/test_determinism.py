@@ -13,6 +13,7 @@ import torch
 from tensordict import TensorDict
 
 from uatorchrl.evaluation.rollout import run_episodes
+from uatorchrl.lockstep import LockstepPolicy
 from uatorchrl.modules import VoxelActor, VoxelActorConfig
 from uatorchrl.policy import make_policy
 
@@ -27,9 +28,15 @@ def _by_seed(results):
     return {r["seed"]: (r["digest"], r["success"], r["keyframes"]) for r in results}
 
 
+_LOGGED = ("argmax_voxel", "chosen_voxel", "max_prob", "entropy", "planning_failed")
+
+
+def _row(k):
+    return tuple(str(k[x]) for x in _LOGGED)
+
+
 def _frames(results):
-    keys = ("argmax_voxel", "chosen_voxel", "max_prob", "entropy", "planning_failed")
-    return {r["seed"]: [tuple(str(k[x]) for x in keys) for k in r["keyframe_log"]] for r in results}
+    return {r["seed"]: [_row(k) for k in r["keyframe_log"]] for r in results}
 
 
 @pytest.mark.sim
@@ -47,6 +54,26 @@ def test_episodes_are_identical_across_workers_order_and_reruns():
     same = run_episodes(TASK, point, SEEDS[::-1], max_keyframes=2)
     assert _by_seed(same) == _by_seed(one) and _frames(same) == _frames(one)
     assert all(k["moved_voxels"] == 0 for r in same for k in r["keyframe_log"])
+
+    # Lockstep: one episode behind greedy; "point" agrees at every keyframe, so greedy's
+    # episode is its episode (and its log is the one it logs alone); a tau-3 ball does not
+    ball = make_policy(actor, "ua-uncalibrated", tau=3.0)
+    lock = run_episodes(
+        TASK,
+        LockstepPolicy({"greedy": greedy, "point": point, "ball": ball}),
+        SEEDS,
+        max_keyframes=2,
+    )
+    assert _by_seed(lock) == _by_seed(one) and _frames(lock) == _frames(one)
+    for r in lock:
+        assert r["lockstep"]["point"]["agreed"]
+        assert [_row(k) for k in r["lockstep"]["point"]["keyframe_log"]] == [
+            _row(k) for k in next(x for x in same if x["seed"] == r["seed"])["keyframe_log"]
+        ]
+    assert not all(r["lockstep"]["ball"]["agreed"] for r in lock)
+    for r in lock:  # where the ball chose another voxel, it did not agree
+        moved = any(k["moved_voxels"] > 0 for k in r["lockstep"]["ball"]["keyframe_log"])
+        assert r["lockstep"]["ball"]["agreed"] == (not moved)
 
 
 def _wall_and_forced_rrt(env, monkeypatch):

@@ -4,6 +4,7 @@ episodes."""
 
 from __future__ import annotations
 
+import functools
 import json
 from pathlib import Path
 
@@ -143,6 +144,20 @@ def test_evaluate_smoke_resume_and_errors(tiny_checkpoint, tmp_path, capsys):
         assert k["calibrated/max_prob"] < k["max_prob"]
         assert k["calibrated/entropy"] > k["entropy"]
         assert 0 < k["confidence/translation"] == pytest.approx(k["max_prob"])
+
+    # lockstep (strategies in one episode behind greedy, re-run where they chose otherwise):
+    # the same rows and keyframe logs
+    lock_out = tmp_path / "ev_lockstep"
+    assert run("evaluate", common + [f"out={lock_out}", "collector.lockstep=true"]) == 0
+    lock_rows = [json.loads(x) for x in (lock_out / "episodes.jsonl").read_text().splitlines()]
+    same = ("strategy", "seed", "success", "keyframes", "planning_failures", "changed", "digest")
+    key = lambda r: (r["strategy"], r["seed"])  # noqa: E731
+    assert sorted(tuple(r[k] for k in same) for r in lock_rows) == sorted(
+        tuple(r[k] for k in same) for r in rows
+    )
+    dump = functools.partial(json.dumps, sort_keys=True)
+    assert sorted(map(dump, read_keyframes(lock_out, lock_rows))) == sorted(map(dump, kfs))
+    assert sorted(map(key, lock_rows)) == sorted(map(key, rows))
 
     # resume: a torn last line is dropped and only that episode runs again
     text = (out / "episodes.jsonl").read_text().splitlines()

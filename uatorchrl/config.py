@@ -109,6 +109,11 @@ class CollectorConfig:
     max_keyframes: int | None = _help(
         "keyframes after which an episode is cut (the collector's max_frames_per_traj)", None
     )
+    lockstep: bool = _help(
+        "run the strategies in one episode while they choose greedy's action; re-run only "
+        "the episodes where one chose otherwise (identical results, fewer episodes)",
+        False,
+    )
 
 
 @dataclass
@@ -242,6 +247,12 @@ class CalibrateConfig:
     episodes: int = _help("calibration episodes per task (the paper's 25)", 25)
     per_head: bool = _help("one temperature per head instead of the paper's shared one", False)
     bins: int = _help("reliability-diagram / ECE bins", 15)
+    folds: int = _help(
+        "episode folds for the cross-validated held-out NLL (shared, per-head, T=1); 0: off", 5
+    )
+    bootstrap: int = _help(
+        "episode-bootstrap resamples for the translation ECE's 95% interval; 0: off", 2000
+    )
     batch: int = _help("keyframes per forward pass", 8)
     out: str | None = _help("null: <checkpoint dir>/calibration", None)
     threads: int | None = _help("torch CPU threads", None)
@@ -264,6 +275,11 @@ class SweepConfig:
     search_sizes: list[float] = _help("Algorithm 2's D values to try as well", factory=list)
     tolerance: float = _help("a hit: the chosen voxel within this many voxels of the expert's", 2.0)
     calibrated: bool = _help("select on temperature-scaled logits (fitted per fold)", True)
+    temperature_modes: list[str] = _help(
+        "T for the translation logits, per fold: shared (all heads, the paper) and/or per_head "
+        "(translation's own T); candidates are crossed with these",
+        factory=lambda: ["shared"],
+    )
     batch: int = _help("keyframes per forward pass", 8)
     out: str | None = _help("null: <checkpoint dir>/calibration/selector.json", None)
     threads: int | None = _help("torch CPU threads", None)

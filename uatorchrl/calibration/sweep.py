@@ -9,11 +9,24 @@ weighted equally; ties to the smaller tau) is written to ``out`` (default
 ``<checkpoint dir>/calibration/selector.json``), which ``uatorchrl evaluate`` reads with
 ``selector_file=<file>``.
 
+``temperature_modes`` (default ``["shared"]``, the paper) lets the sweep also choose how the
+translation logits are scaled: ``"shared"`` divides them by the ``T`` fitted on all four heads,
+``"per_head"`` by the translation head's own ``T`` (fitted on the same training folds; if the
+translation head is separable there, it gets the shared ``T``, see
+:func:`~uatorchrl.calibration.cross_validation.fit_head_temperatures`). With more than one mode,
+every non-greedy candidate is crossed with the modes (each row and ``chosen`` then carry
+``"temperature_mode"``; greedy, unaffected by ``T``, carries ``None``); ties go to the earlier
+mode as listed. Deploy a ``per_head`` choice with temperatures from ``uatorchrl calibrate
+per_head=true``.
+
 Examples:
     >>> from uatorchrl.config import SweepConfig, load_config
     >>> cfg = load_config(SweepConfig, overrides=["taus=[1.5,5]"])
     >>> [c["tau"] for c in candidates(cfg)]
     [None, 1.5, 5.0]
+    >>> cfg = load_config(SweepConfig, overrides=["taus=[2]", "temperature_modes=[shared,per_head]"])
+    >>> [(c["tau"], c["temperature_mode"]) for c in candidates(cfg)]
+    [(None, None), (2.0, 'shared'), (2.0, 'per_head')]
     >>> result = sweep(cfg)  # doctest: +SKIP
 """
 
@@ -29,6 +42,8 @@ import numpy as np
 import torch
 
 from uatorchrl.calibration.calibration_set import calibration_set
+from uatorchrl.calibration.cross_validation import MODES, SEPARABLE_T, is_separable
+from uatorchrl.calibration.metrics import head_confidence_correct
 from uatorchrl.calibration.temperature_fit import fit_temperature
 from uatorchrl.checkpoint import check_tasks, load_actor
 from uatorchrl.config import SweepConfig
@@ -38,16 +53,56 @@ from uatorchrl.modules.selector import select_voxel
 
 __all__ = ["candidates", "choose", "hits", "sweep"]
 
+TRANSLATION = "translation"
+
+
+def _modes(cfg: SweepConfig) -> list[str]:
+    modes = list(getattr(cfg, "temperature_modes", None) or ["shared"])
+    bad = [m for m in modes if m not in MODES]
+    if bad:
+        raise ConfigError(
+            f"temperature_modes must be a non-empty list of {list(MODES)}, got {bad}: set "
+            "temperature_modes=[shared,per_head]"
+        )
+    if len(set(modes)) != len(modes):
+        raise ConfigError(f"temperature_modes lists a mode twice: {modes}")
+    return modes
+
+
+def _crossed(cfg: SweepConfig) -> bool:
+    """Whether candidates carry a temperature mode (anything but the default ``["shared"]``)."""
+    return _modes(cfg) != ["shared"]
+
 
 def candidates(cfg: SweepConfig) -> list[dict[str, Any]]:
-    """The selector settings to compare (greedy first, as the reference)."""
-    out: list[dict[str, Any]] = [
-        {"method": "greedy", "tau": None, "distance": None, "search_size": None}
-    ]
+    """The selector settings to compare (greedy first, as the reference).
+
+    With ``temperature_modes`` other than ``["shared"]``, each candidate but greedy is repeated
+    once per mode (the mode varying fastest) and every candidate has a ``"temperature_mode"``
+    (greedy: ``None``).
+    """
+    modes = _modes(cfg)
+    crossed = _crossed(cfg)
+    greedy: dict[str, Any] = {
+        "method": "greedy",
+        "tau": None,
+        "distance": None,
+        "search_size": None,
+    }
+    if crossed:
+        greedy["temperature_mode"] = None
+    out: list[dict[str, Any]] = [greedy]
+
+    def add(c: dict[str, Any]) -> None:
+        if crossed:
+            out.extend({**c, "temperature_mode": m} for m in modes)
+        else:
+            out.append(c)
+
     for d, t in itertools.product(cfg.distances, cfg.taus):
-        out.append({"method": "exact", "tau": t, "distance": d, "search_size": None})
+        add({"method": "exact", "tau": t, "distance": d, "search_size": None})
         for s in cfg.search_sizes:
-            out.append({"method": "sparse", "tau": t, "distance": d, "search_size": s})
+            add({"method": "sparse", "tau": t, "distance": d, "search_size": s})
     return out
 
 
@@ -101,6 +156,12 @@ def sweep(cfg: SweepConfig) -> dict[str, Any]:
         torch.set_num_threads(cfg.threads)
     if cfg.folds < 2:
         raise ConfigError(f"folds must be >= 2, got {cfg.folds}: set folds=K")
+    modes = _modes(cfg)
+    if not cfg.calibrated and _crossed(cfg):
+        raise ConfigError(
+            f"temperature_modes={modes} needs calibrated=true (uncalibrated logits use T = 1 "
+            "in every mode); drop temperature_modes or set calibrated=true"
+        )
     actor, info = load_actor(cfg.checkpoint)
     tasks = list(cfg.tasks or info["tasks"])
     check_tasks(info["tasks"], tasks, cfg.checkpoint)
@@ -121,18 +182,14 @@ def sweep(cfg: SweepConfig) -> dict[str, Any]:
             test = torch.from_numpy(np.isin(ep_of, fold))
             train = ~test
             if not cfg.calibrated:
-                t = 1.0
+                t_of = {modes[0]: 1.0}
             else:
-                fit = fit_temperature(
-                    {h: v[train] for h, v in cache.logits.items()},
-                    {h: v[train] for h, v in cache.target.items()},
-                    compute_ece=False,
-                )
-                t = float(fit.temperature)
-            scaled = cache.logits["translation"][test].float() / t
+                t_of = _fold_temperatures(cache, train, modes)
             target = cache.target["translation"][test]
+            scaled = {m: cache.logits["translation"][test].float() / t for m, t in t_of.items()}
             for i, c in enumerate(cands):
-                scores[i].extend(hits(scaled, target, c, cfg.tolerance).tolist())
+                z = scaled[c.get("temperature_mode") or modes[0]]
+                scores[i].extend(hits(z, target, c, cfg.tolerance).tolist())
         per_task[task] = [[float(np.mean(s))] for s in scores]
         best_i = int(np.argmax([s[0] for s in per_task[task]]))
         print(
@@ -148,12 +205,15 @@ def sweep(cfg: SweepConfig) -> dict[str, Any]:
     chosen = {"tau": c["tau"], "distance": c["distance"], "selection": c["method"]}
     if c["search_size"]:
         chosen["search_size"] = c["search_size"]
+    if _crossed(cfg):
+        chosen["temperature_mode"] = c["temperature_mode"]
     result = {
         "checkpoint": str(cfg.checkpoint),
         "criterion": f"selected voxel within {cfg.tolerance} voxels of the expert's",
         "folds": cfg.folds,
         "episodes": cfg.episodes,
         "calibrated": cfg.calibrated,
+        **({"temperature_modes": modes} if _crossed(cfg) else {}),
         "tasks": tasks,
         "chosen": chosen,
         "greedy_hit_rate": mean[0],
@@ -169,8 +229,45 @@ def sweep(cfg: SweepConfig) -> dict[str, Any]:
     return result
 
 
+def _fold_temperatures(cache: Any, train: torch.Tensor, modes: Sequence[str]) -> dict[str, float]:
+    """The translation logits' ``T`` per mode, fitted on the ``train`` keyframes.
+
+    ``shared``: one ``T`` for all heads (the paper). ``per_head``: the translation head's own
+    ``T``; if translation is separable on these keyframes (its ``T`` runs to the lower bound,
+    :func:`~uatorchrl.calibration.cross_validation.is_separable`), the shared ``T`` instead (or
+    ``1`` when that is at the bound too).
+    """
+    logits = {h: v[train] for h, v in cache.logits.items()}
+    target = {h: v[train] for h, v in cache.target.items()}
+    out: dict[str, float] = {}
+    shared: float | None = None
+    if "shared" in modes:
+        shared = float(fit_temperature(logits, target, compute_ece=False).temperature)
+        out["shared"] = shared
+    if "per_head" in modes:
+        own = fit_temperature(
+            {TRANSLATION: logits[TRANSLATION]},
+            {TRANSLATION: target[TRANSLATION]},
+            compute_ece=False,
+        )
+        t = float(own.temperature)
+        acc = None
+        if t <= SEPARABLE_T:
+            _, correct = head_confidence_correct(
+                logits[TRANSLATION], target[TRANSLATION], TRANSLATION
+            )
+            acc = float(correct.double().mean())
+        if is_separable(t, own.converged, acc):
+            if shared is None:
+                shared = float(fit_temperature(logits, target, compute_ece=False).temperature)
+            t = shared if shared > SEPARABLE_T else 1.0
+        out["per_head"] = t
+    return {m: out[m] for m in modes}
+
+
 def _name(c: dict[str, Any]) -> str:
     if c["method"] == "greedy":
         return "greedy"
     extra = f", D {c['search_size']:g}" if c["search_size"] else ""
-    return f"{c['method']} tau {c['tau']:g} ({c['distance']}{extra})"
+    mode = f", {c['temperature_mode']} T" if c.get("temperature_mode") else ""
+    return f"{c['method']} tau {c['tau']:g} ({c['distance']}{extra}{mode})"

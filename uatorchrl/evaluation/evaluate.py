@@ -21,6 +21,7 @@ Examples:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import time
 from pathlib import Path
@@ -204,6 +205,7 @@ def resolve(cfg: EvaluateConfig) -> dict[str, Any]:
         "backend": cfg.collector.backend,
         "ray_address": cfg.collector.ray_address,
         "max_keyframes": mk,
+        "lockstep": bool(cfg.collector.lockstep),
         "cameras": cfg.cameras,
         "video": cfg.video,
         "out": cfg.out,
@@ -259,56 +261,67 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
         if run["search_size"] and "search_size_cm" not in extra
         else {}
     )
+
+    def record(res: dict[str, Any], strategy: str) -> None:
+        keyframes = res.pop("keyframe_log", [])
+        res.pop("lockstep", None)
+        row = {"strategy": strategy, "fingerprint": fingerprint(run, strategy), **res}
+        tag = {k: row[k] for k in ("task", "strategy", "seed", "fingerprint")}
+        tag["signal_temperatures_sha256"] = run["signal_temperatures_sha256"]
+        # the keyframes first: an episode line always has its keyframe block before it
+        kf_log.write_many([{**tag, **k} for k in keyframes])
+        log.write(row)
+        rows.append(row)
+
+    def policy_for(strategy: str):
+        return make_policy(
+            actor,
+            strategy,
+            scaler=scaler,
+            tau=None if "tau_cm" in extra else run["tau"],
+            distance=run["distance"],
+            selection=run["selection"],
+            **sel_kwargs,
+            **extra,
+        )
+
+    def play(task: str, strategy: str, policy, seeds: list[int], on_episode, progress=bar):
+        # the first `video` seeds of the run are filmed (those still to run)
+        filmed = [x for x in run["seeds"][: run["video"]] if x in seeds]
+        env_kwargs = (
+            {"video_dir": str(out / "videos" / strategy), "video_seeds": filmed} if filmed else {}
+        )
+        bar.set_postfix_str(f"{task} {strategy}")
+        t0 = time.perf_counter()
+        run_episodes(
+            task,
+            policy,
+            seeds,
+            workers=int(run["workers"]),
+            max_keyframes=run["max_keyframes"],
+            env_kwargs=env_kwargs,
+            on_episode=on_episode,
+            progress=progress,
+            backend=run["backend"],
+            ray_address=run["ray_address"],
+        )
+        bar.write(f"{task} {strategy}: {len(seeds)} episodes in {time.perf_counter() - t0:.0f} s")
+
     try:
-        for (task, strategy), pending in todo.items():
-            if not pending:
-                continue
-            policy = make_policy(
-                actor,
-                strategy,
-                scaler=scaler,
-                tau=None if "tau_cm" in extra else run["tau"],
-                distance=run["distance"],
-                selection=run["selection"],
-                **sel_kwargs,
-                **extra,
-            )
-            bar.set_postfix_str(f"{task} {strategy}")
-            t0 = time.perf_counter()
-
-            def record(res: dict[str, Any], strategy: str = strategy) -> None:
-                keyframes = res.pop("keyframe_log", [])
-                row = {"strategy": strategy, "fingerprint": fingerprint(run, strategy), **res}
-                tag = {k: row[k] for k in ("task", "strategy", "seed", "fingerprint")}
-                tag["signal_temperatures_sha256"] = run["signal_temperatures_sha256"]
-                # the keyframes first: an episode line always has its keyframe block before it
-                kf_log.write_many([{**tag, **k} for k in keyframes])
-                log.write(row)
-                rows.append(row)
-
-            # the first `video` seeds of the run are filmed (those still to run)
-            filmed = [x for x in run["seeds"][: run["video"]] if x in pending]
-            env_kwargs = (
-                {"video_dir": str(out / "videos" / strategy), "video_seeds": filmed}
-                if filmed
-                else {}
-            )
-            run_episodes(
-                task,
-                policy,
-                pending,
-                workers=int(run["workers"]),
-                max_keyframes=run["max_keyframes"],
-                env_kwargs=env_kwargs,
-                on_episode=record,
-                progress=bar,
-                backend=run["backend"],
-                ray_address=run["ray_address"],
-            )
-            bar.write(
-                f"{task} {strategy}: {len(pending)} episodes in {time.perf_counter() - t0:.0f} s"
-            )
-            summarise(run, rows, out)
+        for task in run["tasks"]:
+            pending = {s: todo[task, s] for s in run["strategies"] if todo[task, s]}
+            if run["lockstep"] and len(pending) > 1:
+                pending = _lockstep(task, pending, policy_for, play, record, bar)
+                summarise(run, rows, out)
+            for strategy, seeds in pending.items():
+                play(
+                    task,
+                    strategy,
+                    policy_for(strategy),
+                    seeds,
+                    functools.partial(record, strategy=strategy),
+                )
+                summarise(run, rows, out)
     finally:
         bar.close()
         log.close()
@@ -317,6 +330,45 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
     if run["logger"]:
         log_results(result, make_logger(run["logger"], out, exp_name="evaluation"))
     return result
+
+
+def _lockstep(task, pending, policy_for, play, record, bar) -> dict[str, list[int]]:
+    """Run ``task``'s pending strategies in lockstep behind greedy (or the first); returns, per
+    strategy, the seeds still to run on their own (where it chose another action)."""
+    from uatorchrl.lockstep import LockstepPolicy
+
+    strategies = list(pending)
+    lead = "greedy" if "greedy" in strategies else strategies[0]
+    seeds = sorted(set().union(*pending.values()))
+    wanted = {s: set(v) for s, v in pending.items()}
+    rest: dict[str, list[int]] = {s: [] for s in strategies if s != lead}
+    policy = LockstepPolicy({s: policy_for(s) for s in strategies}, lead=lead)
+
+    def on_episode(res: dict[str, Any]) -> None:
+        others = res.pop("lockstep", {})
+        seed = res["seed"]
+        for s, info in others.items():
+            if seed not in wanted[s]:
+                continue
+            if info["agreed"]:
+                # the lead's episode is this strategy's, bit for bit: it never chose otherwise
+                # (so its "changed" count is the lead's: a positive T keeps the argmax)
+                record({**res, "keyframe_log": info["keyframe_log"], "lockstep": lead}, s)
+                bar.update(1)
+            else:
+                rest[s].append(seed)
+        if seed in wanted[lead]:
+            record(res, lead)
+            bar.update(1)
+
+    bar.write(f"{task}: {', '.join(strategies)} in lockstep behind {lead} ({len(seeds)} seeds)")
+    play(task, lead, policy, seeds, on_episode, progress=None)
+    left = {s: sorted(v) for s, v in rest.items() if v}
+    bar.write(
+        f"{task}: "
+        + ", ".join(f"{s} agreed on {len(wanted[s]) - len(rest[s])}/{len(wanted[s])}" for s in rest)
+    )
+    return left
 
 
 def log_results(result: dict[str, Any], logger) -> None:

@@ -58,6 +58,7 @@ from torchrl.collectors import Collector, MultiSyncCollector
 
 from uatorchrl.envs.keyframe_env import make_keyframe_env
 from uatorchrl.errors import ConfigError, UatorchrlError
+from uatorchrl.lockstep import LOCKSTEP_KEY, agrees
 
 __all__ = ["BACKENDS", "EpisodeFolder", "EvaluationError", "run_episodes"]
 
@@ -78,17 +79,18 @@ _DIGEST_KEYS = (
 reached and the rendered cloud after it -- equal digests mean bit-identical episodes."""
 
 
-def _keyframe_rows(rows: TensorDictBase) -> list[dict[str, Any]]:
+def _keyframe_rows(rows: TensorDictBase, prefix: tuple[str, ...] = ()) -> list[dict[str, Any]]:
     """One dict per frame of a ``[T]`` batch: the voxels, the selector's score, every
-    ``("signals", ...)`` value (nested keys joined with ``/``) and the planning failure."""
+    ``("signals", ...)`` value (nested keys joined with ``/``) and the planning failure;
+    ``prefix``: read a lockstep strategy's outputs (``("lockstep", strategy)``)."""
     n = rows.shape[0]
     cols: dict[str, list] = {
-        "argmax_voxel": rows.get(_CHANGED_KEYS[1]).reshape(n, 3).tolist(),
-        "chosen_voxel": rows.get(_CHANGED_KEYS[0]).reshape(n, 3).tolist(),
-        "neighbourhood_score": rows.get("neighbourhood_score").reshape(n).tolist(),
+        "argmax_voxel": rows.get(prefix + _CHANGED_KEYS[1]).reshape(n, 3).tolist(),
+        "chosen_voxel": rows.get(prefix + _CHANGED_KEYS[0]).reshape(n, 3).tolist(),
+        "neighbourhood_score": rows.get(prefix + ("neighbourhood_score",)).reshape(n).tolist(),
         "planning_failed": [bool(x) for x in rows["next", "planning_failed"].reshape(n).tolist()],
     }
-    sig = rows.get("signals")
+    sig = rows.get(prefix + ("signals",))
     for key in sig.keys(include_nested=True, leaves_only=True):
         name = "/".join((key,) if isinstance(key, str) else key)
         cols[name] = sig.get(key).reshape(n).float().tolist()
@@ -155,6 +157,13 @@ class EpisodeFolder:
             else:
                 changed = [False] * len(seeds)
             frames = _keyframe_rows(rows) if has_signals else None
+            lockstep = {}
+            if LOCKSTEP_KEY in rows.keys():
+                for strategy in rows[LOCKSTEP_KEY].keys():
+                    lockstep[strategy] = (
+                        _keyframe_rows(rows, (LOCKSTEP_KEY, strategy)),
+                        agrees(rows, strategy).reshape(-1).tolist(),
+                    )
             for i, seed in enumerate(seeds):
                 key = (w, int(seed))
                 ep = self._open.setdefault(
@@ -164,6 +173,12 @@ class EpisodeFolder:
                     ep.setdefault("keyframe_log", []).append(
                         {"keyframe": ep["keyframes"], **frames[i]}
                     )
+                for strategy, (kfs, agree) in lockstep.items():
+                    mine = ep.setdefault("lockstep", {}).setdefault(
+                        strategy, {"agreed": True, "keyframe_log": []}
+                    )
+                    mine["agreed"] &= bool(agree[i])
+                    mine["keyframe_log"].append({"keyframe": ep["keyframes"], **kfs[i]})
                 if has_digest:
                     h = ep.setdefault("_digest", hashlib.sha256())
                     for k in _DIGEST_KEYS:
@@ -400,7 +415,8 @@ def run_episodes(
         argmax and chosen voxels, the neighbourhood score, every signal and the planning failure.
         Envs that return the keyframe env's observation add ``"digest"``: a hash of every
         executed action, reached TCP pose and rendered cloud (equal digests: bit-identical
-        episodes).
+        episodes). A :class:`~uatorchrl.lockstep.LockstepPolicy` adds ``"lockstep"``: per other
+        strategy, ``{"agreed": chose the lead's action at every keyframe, "keyframe_log"}``.
 
     Raises:
         ValueError: repeated seeds or ``workers < 1``; :class:`~uatorchrl.errors.ConfigError`
