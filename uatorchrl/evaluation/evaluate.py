@@ -264,7 +264,8 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
 
     def record(res: dict[str, Any], strategy: str) -> None:
         keyframes = res.pop("keyframe_log", [])
-        res.pop("lockstep", None)
+        if isinstance(res.get("lockstep"), dict):
+            res.pop("lockstep")  # run_episodes' per-strategy lockstep info, not provenance
         row = {"strategy": strategy, "fingerprint": fingerprint(run, strategy), **res}
         tag = {k: row[k] for k in ("task", "strategy", "seed", "fingerprint")}
         tag["signal_temperatures_sha256"] = run["signal_temperatures_sha256"]
