@@ -127,8 +127,10 @@ class UncertaintySignals(TensorDictModuleBase):
                 conf = {h: nan for h in self.heads}
             else:
                 max_p, entropy = _translation_stats(t)
-                conf = {}
+                conf = {"translation": max_p}  # the same number: not computed twice
                 for h in self.heads:
+                    if h == "translation":
+                        continue
                     x = tensordict.get(prefix + (h,), None)  # a scaler may scale some heads only
                     conf[h] = (
                         torch.full(moved.shape, float("nan")) if x is None else _confidence(h, x)
