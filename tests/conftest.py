@@ -14,6 +14,7 @@ import torch
 SIM_FIXTURES = frozenset(
     {
         "pickcube_env",
+        "pickcube_demos",
         "env",
         "demo_root",
         "calib_demos",
@@ -42,3 +43,15 @@ def pickcube_env():
     env = ManiSkillKeyframeEnv("PickCube-v1")
     yield env
     env.close()
+
+
+@pytest.fixture(scope="session")
+def pickcube_demos(tmp_path_factory, pickcube_env):
+    """2 real PickCube-v1 expert episodes of the calibration split, recorded once with the
+    session's env: ``(root, summary)``. Shared by every test that needs real demos; a test that
+    modifies demos copies the directory first."""
+    from uatorchrl.data.demos import generate_demos
+
+    root = tmp_path_factory.mktemp("pickcube_demos")
+    summary = generate_demos(root, "PickCube-v1", "calib", 2, env=pickcube_env, progress=False)
+    return root, summary

@@ -20,6 +20,7 @@ from tensordict import MemoryMappedTensor, TensorDict
 from uatorchrl.cli import run
 from uatorchrl.data import demos as demos_mod
 from uatorchrl.data.demos import (
+    DemoDataError,
     DemoGenerationError,
     DemosNotFoundError,
     DemoWriter,
@@ -95,12 +96,11 @@ def env(pickcube_env):
     return pickcube_env
 
 
-@pytest.fixture(scope="module")
-def demo_root(tmp_path_factory, env):
-    """2 real expert episodes of the calibration split (shared: tests copy it to modify it)."""
-    root = tmp_path_factory.mktemp("demos")
-    summary = generate_demos(root, TASK, SPLIT, 2, env=env, progress=False)
-    return root, summary
+@pytest.fixture(scope="session")
+def demo_root(pickcube_demos):
+    """2 real expert episodes of the calibration split (tests/conftest.py; shared: tests copy it
+    to modify it)."""
+    return pickcube_demos
 
 
 def _copy(demo_root, tmp_path) -> Path:
@@ -451,3 +451,27 @@ def test_expert_keyframes_survive_encode_decode(demo_root, env, voxels):
         assert (decoded[:, :3] - ep["action"][:, :3]).abs().max() <= voxel / 2 + 1e-6
         rollout = replay_episode(env, seed, decoded)
         assert bool(rollout["next", "success"][-1]), f"seed {seed} fails after quantisation"
+
+
+def test_demos_under_a_variation_say_so_and_do_not_mix(demo_root, env, tmp_path):
+    """Demos recorded under a variation carry it (manifest and episode.json), and a split of
+    nominal demos refuses episodes of another variation."""
+    nominal = _copy(demo_root, tmp_path)
+    env.set_variation("distractors")
+    try:
+        with pytest.raises(DemoDataError, match="variation"):
+            generate_demos(nominal, TASK, SPLIT, 3, env=env, progress=False)
+        root = tmp_path / "varied"
+        summary = generate_demos(root, TASK, SPLIT, 1, env=env, progress=False)
+    finally:
+        env.set_variation(None)  # the session's env is nominal for every other test
+    assert len(summary.kept) == 1
+    entry = json.loads((root / "manifest.json").read_text())["tasks"][TASK]["splits"][SPLIT]
+    assert entry["env"]["variation"]["name"].startswith("distractors")
+    (seed_dir,) = [p for p in (root / TASK / SPLIT).iterdir() if p.is_dir()]
+    meta = json.loads((seed_dir / "episode.json").read_text())
+    placed = [d for d in meta["variation"]["distractors"] if d["placed"]]
+    assert 1 <= len(placed) <= 4 and meta["variation"]["episode_seed"] == meta["seed"]
+    # the nominal split's manifest has no variation key (made before variations existed)
+    entry = json.loads((nominal / "manifest.json").read_text())["tasks"][TASK]["splits"][SPLIT]
+    assert "variation" not in entry["env"]

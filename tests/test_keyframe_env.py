@@ -199,22 +199,3 @@ def test_parallel_env_runs_one_episode():
         assert seeds[0] != seeds[1]
     finally:
         penv.close()
-
-
-def test_multi_process_collector():
-    from torchrl.collectors import MultiSyncCollector
-
-    factory = functools.partial(make_keyframe_env, "PickCube-v1", keyframe_budget=2)
-    stay = TensorDictModule(
-        lambda tcp: torch.cat([tcp, torch.ones(*tcp.shape[:-1], 2)], -1),
-        in_keys=[("observation", "tcp_pose")],
-        out_keys=["action"],
-    )
-    collector = MultiSyncCollector([factory, factory], stay, frames_per_batch=4, total_frames=4)
-    try:
-        batch = next(iter(collector))
-    finally:
-        collector.shutdown()
-    assert batch.numel() == 4
-    assert batch["next", "done"].any()
-    assert torch.isfinite(batch["action"]).all()

@@ -137,3 +137,23 @@ def test_lockstep_bookkeeping(policies):
         seed = res["seed"]
         assert res["digest"] == f"d{seed}" and res["success"] == (seed == 2)
     assert bar.n == len(recorded)
+
+
+def test_agrees_compares_every_head():
+    # the strategies here only move the translation, but a selector of another head would
+    # execute another action: agreement is on all four discrete heads (hand-made outputs)
+    heads = {"translation": [1, 2, 3], "rotation": [4, 5, 6], "gripper": [1], "collision": [0]}
+
+    def index(**changed):
+        return {h: torch.tensor([changed.get(h, v), v]) for h, v in heads.items()}
+
+    for head, other in (("translation", [1, 2, 4]), ("rotation", [4, 5, 7]), ("gripper", [0]),
+                        ("collision", [1])):  # fmt: skip
+        td = TensorDict(
+            {
+                "action_index": index(),
+                "lockstep": {"x": {"action_index": index(**{head: other})}},
+            },
+            batch_size=[2],
+        )
+        assert agrees(td, "x").tolist() == [False, True], head

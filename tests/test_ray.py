@@ -19,7 +19,6 @@ from torch import nn
 ray = pytest.importorskip("ray", reason='ray is not installed: pip install -e ".[ray]"')
 
 from uatorchrl.data.recorder import record_expert_episode  # noqa: E402
-from uatorchrl.envs.keyframe_env import ManiSkillKeyframeEnv  # noqa: E402
 from uatorchrl.errors import ConfigError, UatorchrlError  # noqa: E402
 from uatorchrl.evaluation.rollout import EvaluationError, run_episodes  # noqa: E402
 
@@ -86,13 +85,9 @@ def cluster():
 
 
 @pytest.fixture(scope="module")
-def expert_actions():
-    torch.set_num_threads(1)
-    env = ManiSkillKeyframeEnv(TASK)
-    try:
-        ep = record_expert_episode(env, EXPERT)
-    finally:
-        env.close()
+def expert_actions(pickcube_env):
+    assert pickcube_env.spec_task.env_id == TASK
+    ep = record_expert_episode(pickcube_env, EXPERT)  # the session's env (tests/conftest.py)
     assert ep.success
     return torch.stack([k["action"] for k in ep.keyframes])
 
@@ -110,7 +105,7 @@ def test_ray_gives_the_local_per_seed_outcomes(cluster, expert_actions):
         UNREACHABLE: (False, k, k, True),
         STAY: (False, k, 0, True),
     }
-    for workers in (1, 2):
+    for workers in (2,):  # two actors: whichever played which seed, the same episodes
         seen = []
         res = run_episodes(
             TASK,

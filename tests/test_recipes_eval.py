@@ -270,3 +270,33 @@ def test_new_selector_settings_keep_old_fingerprints(tiny_checkpoint):
     assert cm["selector_extra"] == {"tau_cm": 7.3}
     with pytest.raises(ConfigError, match="selector.method must be one of"):
         resolve(load_config(EvaluateConfig, None, base + ["selector.method=boltzmann"]))
+
+
+@pytest.mark.sim
+def test_evaluate_under_a_variation(tiny_checkpoint, tmp_path, capsys, pickcube_env):
+    # pickcube_env: a live env keeps the software renderer warm for the in-process ones here
+    out = tmp_path / "ev_var"
+    common = [
+        f"checkpoint={tiny_checkpoint}",
+        "selector_file=null",
+        f"tasks=[{TASK}]",
+        "strategies=[greedy]",
+        "episodes=1",
+        "collector.max_keyframes=1",
+        "collector.workers=1",
+        "progress=false",
+        f"out={out}",
+    ]
+    assert run("evaluate", common + ["variation.preset=depth_noise"]) == 0
+    config = json.loads((out / "run.json").read_text())["config"]
+    assert config["variation"]["name"].startswith("depth_noise")
+    (varied,) = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
+    # the nominal env is another setting: its episode is not the varied one
+    capsys.readouterr()
+    assert run("evaluate", common) == 0
+    assert "0 of 1 episodes already" in capsys.readouterr().out
+    rows = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
+    assert len(rows) == 2 and rows[1]["fingerprint"] != varied["fingerprint"]
+    assert rows[1]["digest"] != varied["digest"]  # the noise changed the cloud it saw
+    assert run("evaluate", common + ["variation.preset=nosuch"]) == 2
+    assert "unknown variation preset" in capsys.readouterr().err

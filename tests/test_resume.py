@@ -1,8 +1,9 @@
 """Resume, proven on a real run: an evaluation killed with SIGKILL after some episodes and
 started again gives the results of an uninterrupted run, and leaves no collector worker behind.
 
-Uses the shipped checkpoint (a trained policy, so episodes end in different ways) on PickCube-v1
-through a 2-worker ``MultiSyncCollector``.
+Uses the shipped checkpoint (a trained policy, so episodes end in different ways) on PickCube-v1;
+the killed run has a 2-worker ``MultiSyncCollector``, the reference and the resumed run one
+in-process worker.
 """
 
 from __future__ import annotations
@@ -63,8 +64,12 @@ def _alive(pid: int) -> bool:
 
 
 def test_killed_evaluation_resumes_to_the_uninterrupted_results(tmp_path):
+    # the uninterrupted reference and the resumed run use one in-process worker (no worker
+    # start-ups: the suite's time); episodes do not depend on the worker count
+    # (tests/test_determinism.py), and the killed run below has two worker processes
+    one_worker = ["collector.workers=1"]
     straight = tmp_path / "straight"
-    assert run("evaluate", ARGS + [f"out={straight}"]) == 0
+    assert run("evaluate", ARGS + one_worker + [f"out={straight}"]) == 0
     expected = _rows(straight)
     assert len(expected) == 4
 
@@ -98,7 +103,7 @@ def test_killed_evaluation_resumes_to_the_uninterrupted_results(tmp_path):
         time.sleep(0.2)
     assert not [w for w in workers if _alive(w)], "collector workers outlived the killed parent"
 
-    assert run("evaluate", ARGS + [f"out={out}"]) == 0
+    assert run("evaluate", ARGS + one_worker + [f"out={out}"]) == 0
     assert _rows(out) == expected  # the same episodes, each once
     res = json.loads((out / "results.json").read_text())
     ref = json.loads((straight / "results.json").read_text())

@@ -25,7 +25,7 @@ from uatorchrl.training import bc_loss, head_metrics, learning_rate, prepare_bat
 torch.set_num_threads(1)
 
 TASK = "PickCube-v1"
-SPLIT = "train"
+SPLIT = "calib"  # the shared session demos (tests/conftest.py)
 REPO = Path(__file__).resolve().parents[1]
 TINY = dict(
     voxels=16, patch=4, feat_dim=8, n_latents=8, latent_dim=16, depth=1, heads=2, head_hidden=32
@@ -219,14 +219,11 @@ def test_augmentation_is_seeded():
 
 
 # ---------------------------------------------------------------------- real demos
-@pytest.fixture(scope="module")
-def demo_root(tmp_path_factory, pickcube_env):
-    """2 real expert episodes of the train split (recorded with the session's PickCube env)."""
-    from uatorchrl.data.demos import generate_demos
-
-    root = tmp_path_factory.mktemp("demos")
-    generate_demos(root, TASK, SPLIT, 2, env=pickcube_env, progress=False)
-    return root
+@pytest.fixture(scope="session")
+def demo_root(pickcube_demos):
+    """2 real expert episodes (tests/conftest.py: the calibration split, recorded once for the
+    session; the trainer reads whichever split it is given)."""
+    return pickcube_demos[0]
 
 
 def test_prepare_batch_on_real_keyframes(demo_root):

@@ -7,6 +7,7 @@ Usage::
     uatorchrl calibrate checkpoint=runs/ten/policy.pt
     uatorchrl sweep    checkpoint=runs/ten/policy.pt
     uatorchrl evaluate --config recipes/configs/evaluate_small.yaml episodes=10
+    uatorchrl failure  calib=outputs/calib test=outputs/evaluate
     uatorchrl evaluate --help          # every key, its type, default and meaning
 
 Each subcommand reads its :mod:`uatorchrl.config` schema, the YAML file given with
@@ -38,6 +39,7 @@ from uatorchrl.config import (
     DemosConfig,
     EvaluateConfig,
     ExportTrajectoriesConfig,
+    FailureConfig,
     FaithfulnessConfig,
     ImportTrajectoriesConfig,
     SweepConfig,
@@ -45,7 +47,7 @@ from uatorchrl.config import (
     config_help,
     load_config,
 )
-from uatorchrl.errors import UatorchrlError
+from uatorchrl.errors import ConfigError, UatorchrlError
 
 __all__ = ["COMMANDS", "Command", "main", "parse", "report_errors", "run"]
 
@@ -57,9 +59,15 @@ def run_demos(cfg: DemosConfig) -> None:
 
     from uatorchrl.data.demos import generate_demos, reference_failures
     from uatorchrl.envs.tasks import resolve_tasks
+    from uatorchrl.envs.variations import resolve_variation
 
     torch.set_num_threads(1)  # torch's threads compete with the software renderer
     ref = cfg.reference_manifest
+    try:  # an unknown preset or a bad magnitude fails before any episode
+        variation = resolve_variation(cfg.variation)
+    except (KeyError, ValueError, TypeError) as err:
+        raise ConfigError(f"variation: {err.args[0] if err.args else err}") from err
+    env_kwargs = {"variation": variation.to_dict()} if variation is not None else None
     for task in resolve_tasks(cfg.tasks):
         known = reference_failures(ref, task, cfg.split) if ref else None
         summary = generate_demos(
@@ -73,6 +81,7 @@ def run_demos(cfg: DemosConfig) -> None:
             verify_replay=cfg.verify_replay,
             progress=cfg.progress,
             known_failures=known,
+            env_kwargs=env_kwargs,
         )
         print(summary, flush=True)
 
@@ -175,6 +184,14 @@ def run_export_trajectories(cfg: ExportTrajectoriesConfig) -> None:
     )
 
 
+def run_failure(cfg: FailureConfig) -> None:
+    """Failure prediction, selective deployment and conformal sets; print the tables."""
+    from uatorchrl.evaluation.failure_report import TABLES_FILE, failure
+
+    failure(cfg)
+    print(Path(cfg.out, TABLES_FILE).read_text())
+
+
 @dataclasses.dataclass(frozen=True)
 class Command:
     """A subcommand: its config schema, what it runs and a one-line description."""
@@ -198,6 +215,9 @@ COMMANDS: dict[str, Command] = {
     ),
     "export-trajectories": Command(
         ExportTrajectoriesConfig, run_export_trajectories, "keyframe demos -> ManiSkill .h5"
+    ),
+    "failure": Command(
+        FailureConfig, run_failure, "failure prediction, selective deployment, conformal sets"
     ),
 }
 """The subcommands, by name (each has ``recipes/<name>.py`` and ``recipes/configs/<name>.yaml``)."""

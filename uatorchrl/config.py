@@ -41,15 +41,18 @@ __all__ = [
     "DEFAULT_DEMOS",
     "CalibrateConfig",
     "CollectorConfig",
+    "ConformalSetsConfig",
     "DemosConfig",
     "EvaluateConfig",
     "ExportTrajectoriesConfig",
+    "FailureConfig",
     "FaithfulnessConfig",
     "ImportTrajectoriesConfig",
     "ModelConfig",
     "SelectorConfig",
     "SweepConfig",
     "TrainConfig",
+    "VariationConfig",
     "config_help",
     "load_config",
 ]
@@ -114,6 +117,11 @@ class CollectorConfig:
         "the episodes where one chose otherwise (identical results, fewer episodes)",
         False,
     )
+    branching: bool = _help(
+        "one worker pool for every task and strategy; strategies share an episode until their "
+        "actions differ, then branch off it (identical results, faster; local backend, no video)",
+        False,
+    )
 
 
 @dataclass
@@ -141,6 +149,18 @@ class ModelConfig:
         }
 
 
+@dataclass
+class VariationConfig:
+    """Deployment variation of the keyframe env (uatorchrl/envs/variations.py); off by default."""
+
+    preset: str | None = _help(
+        "null (off), distractors, camera_shift, stale_calibration or depth_noise; '+' combines "
+        "them (e.g. distractors+depth_noise)",
+        None,
+    )
+    magnitude: float = _help("scales the preset (1: its default strength)", 1.0)
+
+
 # ---------------------------------------------------------------------- commands
 @dataclass
 class DemosConfig:
@@ -161,6 +181,9 @@ class DemosConfig:
     progress: bool = _help("progress bars", True)
     reference_manifest: str | None = _help(
         "an earlier generation's manifest.json: its skipped seeds are not run again", None
+    )
+    variation: VariationConfig = _help(
+        "what the keyframe env varies (distractors, cameras, depth)", factory=VariationConfig
     )
 
 
@@ -308,12 +331,83 @@ class EvaluateConfig:
     selector: SelectorConfig = _help("the uncertainty-aware selector", factory=SelectorConfig)
     collector: CollectorConfig = _help("how episodes run", factory=CollectorConfig)
     cameras: str = _help("camera set of the keyframe env", "default")
+    variation: VariationConfig = _help(
+        "what the keyframe env varies (distractors, cameras, depth)", factory=VariationConfig
+    )
     video: int = _help("write an mp4 of the first N episodes per task and strategy", 0)
     out: str = _help("results directory (resumes what is there)", "outputs/evaluate")
     threads: int = _help("torch threads of the main process", 1)
     bootstrap: int = _help("paired-bootstrap resamples for the CI", 10000)
     logger: str | None = _help("also log the success table to csv/tensorboard/wandb/mlflow", None)
     progress: bool = _help("progress bar", True)
+
+
+@dataclass
+class ConformalSetsConfig:
+    """The conformal voxel sets of ``uatorchrl failure`` (expert keyframes of the demos)."""
+
+    checkpoint: str | None = _help(
+        "policy checkpoint whose translation logits are scored; null: no conformal sets", None
+    )
+    temperatures: str | None = _help(
+        "temperature file (null: <checkpoint dir>/calibration/temperatures.json)", None
+    )
+    calib_demos: str = _help("demo root holding <task>/calib (fits the quantile)", DEFAULT_DEMOS)
+    test_demos: str = _help(
+        "demo root holding <task>/test (measures coverage; `uatorchrl demos split=test`)",
+        DEFAULT_DEMOS,
+    )
+    tasks: list[str] | None = _help("null: the checkpoint's tasks", None)
+    epsilons: list[float] = _help("miscoverage levels", factory=lambda: [0.05, 0.1, 0.2])
+    calib_episodes: int | None = _help(
+        "calib demos per task (25: those the temperatures were fitted on; null: all)", 25
+    )
+    test_episodes: int | None = _help("test demos per task (null: all)", None)
+    calibrated: bool = _help("temperature-scaled logits (false: raw, T = 1)", True)
+    batch: int = _help("keyframes per forward pass", 8)
+
+
+@dataclass
+class FailureConfig:
+    """``uatorchrl failure``: failure prediction, selective deployment and conformal sets."""
+
+    calib: str = _help(
+        "`uatorchrl evaluate split=calib out=...` folder (fit and thresholds)", "outputs/calib"
+    )
+    test: str = _help(
+        "`uatorchrl evaluate` folder of the test split (every reported number)", "outputs/evaluate"
+    )
+    out: str = _help("report directory (uncertainty.json, uncertainty.md, PNGs)", "outputs/failure")
+    strategy: str = _help(
+        "whose episodes to read (greedy, ua-uncalibrated, ua-calibrated)", "ua-calibrated"
+    )
+    features: list[str] | None = _help(
+        "success-predictor features, keyframe-log columns (null: calibrated max_prob and "
+        "entropy, neighbourhood_score, keyframe)",
+        None,
+    )
+    epsilons: list[float] = _help(
+        "failure rates allowed among accepted episodes", factory=lambda: [0.1, 0.2, 0.3]
+    )
+    delta: float = _help("Learn then Test: allowed probability of a wrong certificate", 0.1)
+    bootstrap: int = _help("episode-bootstrap resamples of the AUROC intervals; 0: off", 2000)
+    bins: int = _help("reliability bins of P(success)", 10)
+    C: float = _help("inverse L2 strength of the logistic regression", 1.0)
+    isotonic: bool = _help("recalibrate its probabilities by isotonic regression", False)
+    ltt_holdout: float = _help(
+        "share of calib episodes kept out of the fit for the thresholds (0: in-sample)", 0.5
+    )
+    selective_risk: str = _help(
+        "first: decide before acting (first keyframe's risk); max: stop at the first alarm",
+        "first",
+    )
+    bound: str = _help("Learn then Test p-value: binomial or hoeffding_bentkus", "binomial")
+    min_accepted: int | None = _help("where the test sequence starts (null: its default)", None)
+    seed: int = _help("seed of the held-out draw and the bootstraps", 0)
+    conformal: ConformalSetsConfig = _help(
+        "conformal voxel sets of the expert keyframes", factory=ConformalSetsConfig
+    )
+    threads: int | None = _help("torch CPU threads", None)
 
 
 C = TypeVar("C")

@@ -5,4 +5,6 @@ selector_file: checkpoints/calibration/selector.json   # uatorchrl sweep's choic
 collector:
   workers: 2          # MultiSyncCollector with two envs
   max_keyframes: 10   # 2x the longest six-task demo (5 keyframes); the env's budget stays 25
+  # branching: true   # one worker pool for all tasks and strategies, the strategies sharing
+  #                   # each episode until their actions differ: the same rows, faster
 out: outputs/evaluate

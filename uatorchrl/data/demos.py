@@ -159,6 +159,13 @@ def env_config(env) -> dict[str, Any]:
             "strict_quaternion": bool(env.strict_quaternion),
             "action_dim": int(env.action_spec.shape[-1]),
             "observation_spec": _spec_schema(env.observation_spec),
+            # only when set, so the manifests of nominal splits made before variations existed
+            # still match
+            **(
+                {"variation": env.variation.to_dict()}
+                if getattr(env, "variation", None) is not None
+                else {}
+            ),
         }
     )
 
@@ -539,6 +546,8 @@ class DemoWriter:
             "versions": package_versions(),
             "written": _now(),
         }
+        if getattr(episode, "variation", None):
+            meta["variation"] = episode.variation  # what this episode's scene got (poses, ...)
         try:
             td.memmap(tmp)
             meta["write_s"] = time.perf_counter() - t0

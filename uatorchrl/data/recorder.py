@@ -34,13 +34,18 @@ from uatorchrl.envs.planner_seed import planning_seed, seed_motion_planner
 
 @dataclass
 class ExpertEpisode:
-    """One expert episode: keyframes (observation before + action) and whether it succeeded."""
+    """One expert episode: keyframes (observation before + action) and whether it succeeded.
+
+    ``variation`` is what the episode varied
+    (:meth:`~uatorchrl.envs.keyframe_env.ManiSkillKeyframeEnv.variation_info`; ``None``: nothing).
+    """
 
     task: str
     seed: int
     success: bool
     keyframes: list[TensorDict] = field(default_factory=list)
     planner_failures: int = 0
+    variation: dict | None = None
 
     def stack(self) -> TensorDict:
         """The keyframes as one ``[K]`` TensorDict (strings become ``NonTensorStack``)."""
@@ -193,6 +198,7 @@ def record_expert_episode(env: ManiSkillKeyframeEnv, seed: int) -> ExpertEpisode
         success=success,
         keyframes=recorder.keyframes,
         planner_failures=recorder.planner_failures,
+        variation=env.variation_info(),
     )
 
 

@@ -14,6 +14,11 @@ Per step (one keyframe), with mplib through ManiSkill's Panda motion-planning so
 3. render the merged world-frame point cloud of the cameras (only here: low-level steps run in
    ManiSkill's ``state`` observation mode, ~3 ms instead of ~300 ms each).
 
+Variations (``variation=``, :mod:`uatorchrl.envs.variations`; off by default): distractor objects
+built into the scene, cameras shifted per episode, depth noise and dropped points; each drawn
+from the episode seed. Depth noise and a stale calibration change the cloud the planner's
+obstacles come from too.
+
 A planning failure is a failed keyframe: the arm and gripper stay, ``planning_failed`` is set,
 the keyframe counts against the budget; nothing raises. The episode ends at success
 (``terminated``) or after the task's keyframe budget (``truncated``).
@@ -51,10 +56,29 @@ from torchrl.data import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
 
 from uatorchrl.envs.planner_seed import planning_seed, seed_motion_planner
-from uatorchrl.envs.tasks import TaskSpec, get_task
+from uatorchrl.envs.tasks import DEFAULT_SCENE_BOUNDS, TaskSpec, get_task
+from uatorchrl.envs.variations import (
+    DISTRACTOR_PREFIX,
+    SALTS,
+    CameraShift,
+    Distractor,
+    DistractorSpec,
+    Variation,
+    apply_depth_noise,
+    distractor_area,
+    draw_camera_offset,
+    draw_distractors,
+    place_distractors,
+    pose_matrix,
+    resolve_variation,
+    shifted_pose,
+    variation_rng,
+)
 
 ACTION_DIM = 9
 _GROUND = "ground"
+_TABLE = "table-workspace"  # ManiSkill's TableSceneBuilder
+_TABLE_HEIGHT = 0.9196429  # the table top is z = 0, the floor z = -_TABLE_HEIGHT
 
 
 @dataclass(frozen=True)
@@ -104,11 +128,21 @@ def _quiet_maniskill() -> None:
     warnings.filterwarnings("ignore", message="component.pose can be ambiguous")
 
 
-def _keyframe_task_class(env_id: str, cameras: Sequence[CameraSpec]):
-    """The ManiSkill task class with its sensors replaced by ``cameras``.
+def _keyframe_task_class(
+    env_id: str,
+    cameras: Sequence[CameraSpec],
+    scene_bounds: Sequence[float] = DEFAULT_SCENE_BOUNDS,
+):
+    """The ManiSkill task class with its sensors replaced by ``cameras``, and variation hooks.
 
     ManiSkill's ``sensor_configs`` argument only edits existing cameras, so extra cameras need a
     subclass overriding ``_default_sensor_configs``; agent-mounted cameras are dropped.
+
+    The subclass also applies the instance's ``_uat_variation`` (a
+    :class:`~uatorchrl.envs.variations.Variation` or ``None``, set by the keyframe env) at every
+    reconfigure: ``_load_scene`` builds the distractors after the task's own actors,
+    ``_initialize_episode`` places them once the task has placed its objects, and the sensor
+    configs shift the cameras. With ``None`` each hook does exactly what the task does.
     """
     from mani_skill.sensors.camera import CameraConfig
     from mani_skill.utils import sapien_utils
@@ -119,11 +153,13 @@ def _keyframe_task_class(env_id: str, cameras: Sequence[CameraSpec]):
     base = REGISTERED_ENVS[env_id].cls
 
     def sensor_configs(self):
+        poses = [sapien_utils.look_at(c.eye, c.target) for c in cameras]
+        shift = _variation_part(self, "camera_shift")
+        if shift is not None:
+            poses = _shift_cameras(self, cameras, poses, shift)
         return [
-            CameraConfig(
-                c.name, sapien_utils.look_at(c.eye, c.target), c.width, c.height, c.fov, 0.01, 100
-            )
-            for c in cameras
+            CameraConfig(c.name, pose, c.width, c.height, c.fov, 0.01, 100)
+            for c, pose in zip(cameras, poses)
         ]
 
     def setup_sensors(self, options):
@@ -135,11 +171,160 @@ def _keyframe_task_class(env_id: str, cameras: Sequence[CameraSpec]):
             self._sensor_configs.pop(uid, None)
         self.scene.sensors = self._sensors
 
+    def load_scene(self, options):
+        base._load_scene(self, options)
+        self._uat_distractors, self._uat_distractor_info = [], []
+        spec = _variation_part(self, "distractors")
+        if spec is not None:
+            _build_distractors(self, spec)
+
+    def initialize_episode(self, env_idx, options):
+        base._initialize_episode(self, env_idx, options)
+        if getattr(self, "_uat_distractors", None):
+            _place_distractors(self, _variation_part(self, "distractors"), scene_bounds)
+
     return type(
         f"{base.__name__}Keyframe",
         (base,),
-        {"_default_sensor_configs": property(sensor_configs), "_setup_sensors": setup_sensors},
+        {
+            "_default_sensor_configs": property(sensor_configs),
+            "_setup_sensors": setup_sensors,
+            "_load_scene": load_scene,
+            "_initialize_episode": initialize_episode,
+            "_uat_variation": None,
+        },
     )
+
+
+# ---------------------------------------------------------------------- variation hooks
+def _variation_part(task_env, part: str):
+    """One part of the task env's current variation (``None``: off)."""
+    variation = getattr(task_env, "_uat_variation", None)
+    return None if variation is None else getattr(variation, part)
+
+
+def _task_episode_seed(task_env) -> int:
+    return int(task_env._episode_seed[0])
+
+
+def _shift_cameras(task_env, cameras, poses, shift: CameraShift):
+    """The cameras' poses moved per episode (drawn from the episode seed); records them."""
+    from mani_skill.utils.structs.pose import Pose
+
+    rng = variation_rng(_task_episode_seed(task_env), SALTS["camera_shift"])
+    out, info = [], {}
+    for c, pose in zip(cameras, poses):
+        p0 = pose.p.reshape(-1).double().numpy()
+        q0 = pose.q.reshape(-1).double().numpy()
+        translation, axis, angle = draw_camera_offset(shift, rng)
+        p, q = shifted_pose(p0, q0, translation, axis, angle)
+        out.append(
+            Pose.create_from_pq(
+                p=torch.tensor(p, dtype=torch.float32), q=torch.tensor(q, dtype=torch.float32)
+            )
+        )
+        info[c.name] = {
+            "translation_m": translation.tolist(),
+            "translation_cm": float(np.linalg.norm(translation) * 100),
+            "rotation_axis": axis.tolist(),
+            "rotation_deg": math.degrees(angle),
+            "nominal_pose": [*p0.tolist(), *q0.tolist()],
+            "pose": [*p.tolist(), *q.tolist()],
+            "calibrated": shift.calibrated,
+        }
+    task_env._uat_camera_info = info
+    return out
+
+
+def _build_distractors(task_env, spec: DistractorSpec) -> None:
+    """Build the episode's distractors (drawn from its seed) as dynamic actors, parked."""
+    import sapien
+    from mani_skill.utils.building import actors
+
+    rng = variation_rng(_task_episode_seed(task_env), SALTS["distractors"])
+    for i, d in enumerate(draw_distractors(spec, rng)):
+        name = f"{DISTRACTOR_PREFIX}{i}"
+        colour = [*d.rgb, 1.0]
+        parked = sapien.Pose(p=_parking(i, d))
+        if d.kind == "sphere":
+            actor = actors.build_sphere(
+                task_env.scene, d.size_m / 2, colour, name, initial_pose=parked
+            )
+        else:
+            actor = actors.build_box(
+                task_env.scene, list(d.half_extents), colour, name, initial_pose=parked
+            )
+        task_env._uat_distractors.append((d, actor))
+
+
+def _parking(i: int, d: Distractor) -> list[float]:
+    """Where a distractor with no free pose waits: on the floor, behind the cameras."""
+    return [3.0 + 0.3 * i, 3.0, -_TABLE_HEIGHT + d.half_extents[2]]
+
+
+def _xy_box(actor) -> tuple[float, float, float, float] | None:
+    """The world-frame xy bounding box of an actor's visual (else collision) meshes."""
+    import sapien.physx as physx
+    from mani_skill.utils.geometry.trimesh_utils import (
+        get_actor_visual_meshes,
+        get_component_meshes,
+    )
+
+    pts = []
+    for entity in actor._objs:
+        meshes = get_actor_visual_meshes(entity)
+        if not meshes:
+            for comp in entity.components:
+                if isinstance(comp, physx.PhysxRigidBaseComponent):
+                    meshes += get_component_meshes(comp)
+        m = entity.pose.to_transformation_matrix()
+        pts += [np.asarray(mesh.vertices) @ m[:3, :3].T + m[:3, 3] for mesh in meshes]
+    if not pts:
+        return None
+    xy = np.concatenate(pts)[:, :2]
+    lo, hi = xy.min(0), xy.max(0)
+    return (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
+
+
+def _place_distractors(task_env, spec: DistractorSpec, scene_bounds: Sequence[float]) -> None:
+    """Place the built distractors at free poses on the table (see
+    :func:`~uatorchrl.envs.variations.place_distractors`); park those with none."""
+    import sapien
+
+    keepout = []
+    for name, actor in task_env.scene.actors.items():
+        if name in (_GROUND, _TABLE) or name.startswith(DISTRACTOR_PREFIX):
+            continue
+        box = _xy_box(actor)
+        if box is not None:
+            keepout.append(box)
+    robot_xy = task_env.agent.robot.pose.p.reshape(-1)[:2].double().numpy()
+    rng = variation_rng(_task_episode_seed(task_env), SALTS["placement"])
+    draws = [d for d, _ in task_env._uat_distractors]
+    area = distractor_area(spec, scene_bounds)
+    poses = place_distractors(draws, spec, area, keepout, robot_xy, rng)
+    info = []
+    for i, ((d, actor), pose) in enumerate(zip(task_env._uat_distractors, poses)):
+        if pose is None:
+            p, q = _parking(i, d), [1.0, 0.0, 0.0, 0.0]
+        else:
+            x, y, yaw = pose
+            p = [x, y, d.half_extents[2]]
+            q = [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
+        actor.set_pose(sapien.Pose(p=p, q=q))
+        info.append(
+            {
+                "name": actor.name,
+                "kind": d.kind,
+                "size_m": d.size_m,
+                "colour": d.colour if isinstance(d.colour, str) else list(d.colour),
+                "half_extents": list(d.half_extents),
+                "placed": pose is not None,
+                "pose": [*map(float, p), *q],
+            }
+        )
+    task_env._uat_distractor_info = info
+    task_env._uat_keepout = keepout
 
 
 class ManiSkillKeyframeEnv(EnvBase):
@@ -167,6 +352,13 @@ class ManiSkillKeyframeEnv(EnvBase):
             frame with CPU rendering, so only the episodes asked for are filmed).
         video_seeds: the episode seeds to film.
         video_every: low-level steps per video frame.
+        variation: what to vary per episode (:mod:`uatorchrl.envs.variations`): ``None``
+            (default: nothing, the nominal env bit for bit), a preset name
+            (``"distractors"``, ``"camera_shift"``, ``"stale_calibration"``, ``"depth_noise"``,
+            joined by ``"+"``), ``{"preset": name, "magnitude": m}`` or a
+            :class:`~uatorchrl.envs.variations.Variation`. Drawn from the episode seed, so a
+            seed reproduces its varied episode; :meth:`variation_info` says what an episode
+            got; :meth:`set_variation` changes it from the next reset.
 
     An episode's seed can be given per reset as ``env.reset(TensorDict(episode_seed=...))``;
     otherwise it is the next of ``episode_seeds``, or drawn from the generator seeded by
@@ -197,6 +389,7 @@ class ManiSkillKeyframeEnv(EnvBase):
         video_dir: str | None = None,
         video_seeds: Sequence[int] = (),
         video_every: int = 4,
+        variation: Variation | str | dict | None = None,
         device: str | torch.device = "cpu",
     ) -> None:
         super().__init__(device=device, batch_size=torch.Size([]))
@@ -227,8 +420,9 @@ class ManiSkillKeyframeEnv(EnvBase):
         self.workspace_low, self.workspace_high = lo, hi
         self._bounds = torch.cat([lo, hi])
 
+        self.variation = resolve_variation(variation)  # checked before the (slow) scene build
         _quiet_maniskill()
-        cls = _keyframe_task_class(self.spec_task.env_id, self.cameras)
+        cls = _keyframe_task_class(self.spec_task.env_id, self.cameras, self.spec_task.scene_bounds)
         self._env = cls(
             obs_mode="pointcloud",
             control_mode="pd_joint_pos",
@@ -237,6 +431,8 @@ class ManiSkillKeyframeEnv(EnvBase):
             render_backend=render_backend,
             num_envs=1,
         )
+        self._active: Variation | None = None  # the variation of the current episode
+        self._camera_poses: list[tuple[np.ndarray, np.ndarray]] | None = None
         self._planner = None
         self._keyframe = 0
         self._episode_seed = 0
@@ -336,9 +532,12 @@ class ManiSkillKeyframeEnv(EnvBase):
         valid = xyzw[:, 3] > 0.5
         for gid in self._ground_ids:
             valid &= seg != gid
-        xyz = torch.where(valid[:, None], xyzw[:, :3], torch.zeros(()))
+        points = xyzw[:, :3]
+        if self._cloud_varies():
+            points, valid = self._vary_cloud(points, valid)
+        xyz = torch.where(valid[:, None], points, torch.zeros(()))
         rgb = torch.where(valid[:, None], pc["rgb"][0].cpu(), torch.zeros((), dtype=torch.uint8))
-        self._last_cloud = (xyzw[:, :3], seg, valid)
+        self._last_cloud = (points, seg, valid)
         qpos = self._env.agent.robot.get_qpos()[0].cpu()
         t = self._keyframe
         # PerAct's time feature, 1 at the first keyframe, -1 at the last one the policy acts on
@@ -368,6 +567,71 @@ class ManiSkillKeyframeEnv(EnvBase):
             batch_size=[],
         )
 
+    # ------------------------------------------------------------------ variations
+    def set_variation(self, variation: Variation | str | dict | None) -> None:
+        """Vary the episodes from the next reset on (the current one keeps its variation; the
+        scene is rebuilt at every reset); ``None`` turns variations off (the nominal env, bit for
+        bit). Takes what ``variation=`` takes."""
+        self.variation = resolve_variation(variation)
+
+    def variation_info(self) -> dict | None:
+        """What the current episode varies, as JSON-able data (``None``: nothing, or no reset
+        yet).
+
+        ``"variation"``: the spec (:meth:`~uatorchrl.envs.variations.Variation.to_dict`);
+        ``"episode_seed"``; with distractors, ``"distractors"``: per object its name, kind,
+        size, colour, ``placed`` (``False``: no free pose, parked off the table) and pose
+        ``[x, y, z, qw, qx, qy, qz]`` at reset; with a camera shift, ``"cameras"``: per camera
+        the translation (m and cm), rotation (axis, degrees) and the nominal and true poses.
+        """
+        v = self._active
+        if v is None:
+            return None
+        info: dict = {"variation": v.to_dict(), "episode_seed": self._episode_seed}
+        if v.distractors is not None:
+            info["distractors"] = [dict(d) for d in getattr(self._env, "_uat_distractor_info", [])]
+        if v.camera_shift is not None:
+            info["cameras"] = {
+                k: dict(v) for k, v in getattr(self._env, "_uat_camera_info", {}).items()
+            }
+        return info
+
+    def _cloud_varies(self) -> bool:
+        v = self._active
+        return v is not None and (
+            v.depth_noise is not None
+            or (v.camera_shift is not None and not v.camera_shift.calibrated)
+        )
+
+    def _vary_cloud(self, xyz: torch.Tensor, valid: torch.Tensor):
+        """Depth noise along each camera's rays, then (stale calibration) each camera's points
+        expressed with its nominal pose instead of its true one (world frame, float32)."""
+        v = self._active
+        pts = xyz.numpy().astype(np.float64)
+        keep = valid.numpy().copy()
+        sizes = [c.width * c.height for c in self.cameras]
+        if v.depth_noise is not None:
+            origins = np.repeat(np.stack([p for p, _ in self._camera_poses]), sizes, axis=0)
+            rng = variation_rng(self._episode_seed, SALTS["depth_noise"], self._keyframe)
+            pts, keep = apply_depth_noise(pts, keep, origins, v.depth_noise, rng)
+        if v.camera_shift is not None and not v.camera_shift.calibrated:
+            start = 0
+            for c, n, (p, q) in zip(self.cameras, sizes, self._camera_poses):
+                nominal = self._env._uat_camera_info[c.name]["nominal_pose"]
+                m = pose_matrix(nominal[:3], nominal[3:]) @ np.linalg.inv(pose_matrix(p, q))
+                pts[start : start + n] = pts[start : start + n] @ m[:3, :3].T + m[:3, 3]
+                start += n
+        return torch.from_numpy(pts.astype(np.float32)), torch.from_numpy(keep)
+
+    def _read_camera_poses(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The cameras' true world poses ``(p, q wxyz)``, in :attr:`cameras` order."""
+        out = []
+        for c in self.cameras:
+            raw = self._env._sensors[c.name].camera.get_global_pose().raw_pose.reshape(-1)
+            raw = raw.double().cpu().numpy()
+            out.append((raw[:3], raw[3:]))
+        return out
+
     def success(self) -> bool:
         """Whether the task is solved in the current state."""
         return bool(self._env.evaluate()["success"].reshape(-1)[0])
@@ -383,6 +647,8 @@ class ManiSkillKeyframeEnv(EnvBase):
             seed = int(self._rng.integers(0, 2**31 - 1))
         self._video.finish()  # an episode cut short by a collector ends at the next reset
         self._episode_seed = seed
+        # the task's hooks read the variation while the scene is rebuilt (and only then)
+        self._env._uat_variation = self._active = self.variation
         with self._rendering():
             # Rebuilding the scene at every reset makes a seed reproduce its episode exactly:
             # some tasks drift on repeated resets otherwise (ManiSkill 3.0.1: seeded resets of
@@ -395,6 +661,7 @@ class ManiSkillKeyframeEnv(EnvBase):
         ]
         self._planner = self._make_planner()
         self._keyframe = 0
+        self._camera_poses = self._read_camera_poses() if self._cloud_varies() else None
         phrasings = self.spec_task.instructions
         idx = (
             self.instruction_index if self.instruction_index is not None else seed % len(phrasings)

@@ -7,7 +7,11 @@ collectors (:func:`~uatorchrl.evaluation.rollout.run_episodes`), appends each fi
 keyframes to ``<out>/keyframes.jsonl`` (the uncertainty signals of every keyframe; with a
 temperature file that covers the tasks, every strategy logs the calibrated signals too), skips
 what an earlier run of the same settings finished, and rewrites the report
-(:func:`~uatorchrl.evaluation.report.summarise`) after every block.
+(:func:`~uatorchrl.evaluation.report.summarise`) after every block. With
+``collector.branching=true`` all of a run's episodes go through one worker pool instead, the
+strategies of a seed sharing an episode until their actions differ
+(:func:`~uatorchrl.evaluation.branching.run_branching`); the rows are the same, and the report is
+written at the end.
 
 Examples:
     >>> from uatorchrl.config import EvaluateConfig, load_config
@@ -129,10 +133,32 @@ def resolve(cfg: EvaluateConfig) -> dict[str, Any]:
         raise ConfigError(f"collector.backend must be local or ray, got {cfg.collector.backend!r}")
     if cfg.cameras != "default":
         raise ConfigError(f"cameras must be 'default', got {cfg.cameras!r}")
+    from uatorchrl.envs.variations import resolve_variation
+
+    try:  # an unknown preset fails before any episode
+        variation = resolve_variation(cfg.variation)
+    except (KeyError, ValueError, TypeError) as err:
+        raise ConfigError(f"variation: {err.args[0] if err.args else err}") from err
     if cfg.logger is not None:
         check_logger(cfg.logger)  # a missing package fails before hours of episodes
     if cfg.video < 0:
         raise ConfigError(f"video must be >= 0 (episodes per task and strategy), got {cfg.video}")
+    if cfg.collector.branching:
+        if cfg.collector.lockstep:
+            raise ConfigError(
+                "collector.branching and collector.lockstep both share episodes between "
+                "strategies: set only one (branching keeps the shared prefix, so it is faster)"
+            )
+        if cfg.collector.backend != "local":
+            raise ConfigError(
+                "collector.branching runs its worker pool on this machine: set "
+                "collector.backend=local, or collector.branching=false to run on Ray"
+            )
+        if cfg.video:
+            raise ConfigError(
+                "collector.branching films no episode (a branch replays its start in another "
+                "episode): set video=0, or collector.branching=false to film"
+            )
     selector = dataclasses.asdict(cfg.selector)
     explicit = set(getattr(cfg, "_overrides", ()))
     if cfg.selector_file:
@@ -206,7 +232,10 @@ def resolve(cfg: EvaluateConfig) -> dict[str, Any]:
         "ray_address": cfg.collector.ray_address,
         "max_keyframes": mk,
         "lockstep": bool(cfg.collector.lockstep),
+        "branching": bool(cfg.collector.branching),
         "cameras": cfg.cameras,
+        # the deployment variation (None: the nominal env; a fingerprint input only when set)
+        "variation": variation.to_dict() if variation is not None else None,
         "video": cfg.video,
         "out": cfg.out,
         "threads": cfg.threads,
@@ -292,6 +321,8 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
         env_kwargs = (
             {"video_dir": str(out / "videos" / strategy), "video_seeds": filmed} if filmed else {}
         )
+        if run["variation"] is not None:
+            env_kwargs["variation"] = run["variation"]
         bar.set_postfix_str(f"{task} {strategy}")
         t0 = time.perf_counter()
         run_episodes(
@@ -309,20 +340,23 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
         bar.write(f"{task} {strategy}: {len(seeds)} episodes in {time.perf_counter() - t0:.0f} s")
 
     try:
-        for task in run["tasks"]:
-            pending = {s: todo[task, s] for s in run["strategies"] if todo[task, s]}
-            if run["lockstep"] and len(pending) > 1:
-                pending = _lockstep(task, pending, policy_for, play, record, bar)
-                summarise(run, rows, out)
-            for strategy, seeds in pending.items():
-                play(
-                    task,
-                    strategy,
-                    policy_for(strategy),
-                    seeds,
-                    functools.partial(record, strategy=strategy),
-                )
-                summarise(run, rows, out)
+        if run["branching"]:  # one worker pool for the whole run; the report at the end
+            _branching(run, todo, policy_for, record, bar)
+        else:
+            for task in run["tasks"]:
+                pending = {s: todo[task, s] for s in run["strategies"] if todo[task, s]}
+                if run["lockstep"] and len(pending) > 1:
+                    pending = _lockstep(task, pending, policy_for, play, record, bar)
+                    summarise(run, rows, out)
+                for strategy, seeds in pending.items():
+                    play(
+                        task,
+                        strategy,
+                        policy_for(strategy),
+                        seeds,
+                        functools.partial(record, strategy=strategy),
+                    )
+                    summarise(run, rows, out)
     finally:
         bar.close()
         log.close()
@@ -370,6 +404,46 @@ def _lockstep(task, pending, policy_for, play, record, bar) -> dict[str, list[in
         + ", ".join(f"{s} agreed on {len(wanted[s]) - len(rest[s])}/{len(wanted[s])}" for s in rest)
     )
     return left
+
+
+def _branching(run, todo, policy_for, record, bar) -> None:
+    """Run every pending ``(task, strategy, seed)`` through one branching worker pool
+    (:func:`~uatorchrl.evaluation.branching.run_branching`), recording each episode as it ends."""
+    from uatorchrl.evaluation.branching import run_branching
+
+    pending = {key: seeds for key, seeds in todo.items() if seeds}
+    if not pending:
+        return
+    strategies = [s for s in run["strategies"] if any(k[1] == s for k in pending)]
+    shared: dict[str, list[int]] = {s: [0, 0] for s in strategies}
+
+    def on_episode(strategy: str, res: dict[str, Any]) -> None:
+        shared[strategy][0] += res["branch"]
+        shared[strategy][1] += res["keyframes"]
+        record(res, strategy)
+        bar.update(1)
+
+    n = sum(len(v) for v in pending.values())
+    bar.write(
+        f"branching: {n} episodes of {len({t for t, _ in pending})} task(s) x "
+        f"{len(strategies)} strategy(ies) on {run['workers']} worker(s)"
+    )
+    bar.set_postfix_str("branching")
+    t0 = time.perf_counter()
+    # the env settings every episode of the run shares (a variation, when the run has one)
+    env_kwargs = {"variation": run["variation"]} if run.get("variation") is not None else None
+    run_branching(
+        pending,
+        {s: policy_for(s) for s in strategies},
+        workers=int(run["workers"]),
+        max_keyframes=run["max_keyframes"],
+        env_kwargs=env_kwargs,
+        on_episode=on_episode,
+    )
+    bar.write(
+        f"branching: {n} episodes in {time.perf_counter() - t0:.0f} s; keyframes shared with "
+        "another strategy: " + ", ".join(f"{s} {a}/{b}" for s, (a, b) in shared.items())
+    )
 
 
 def log_results(result: dict[str, Any], logger) -> None:

@@ -55,12 +55,13 @@ from typing import Any
 
 from tensordict import TensorDictBase
 from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.collectors.weight_update import WeightUpdaterBase
 
 from uatorchrl.envs.keyframe_env import make_keyframe_env
 from uatorchrl.errors import ConfigError, UatorchrlError
 from uatorchrl.lockstep import LOCKSTEP_KEY, agrees
 
-__all__ = ["BACKENDS", "EpisodeFolder", "EvaluationError", "run_episodes"]
+__all__ = ["BACKENDS", "EpisodeFolder", "EvaluationError", "FrozenPolicy", "run_episodes"]
 
 BACKENDS = ("local", "ray")
 """The values of ``run_episodes(backend=...)`` (the evaluation recipe's ``backend`` key)."""
@@ -99,6 +100,26 @@ def _keyframe_rows(rows: TensorDictBase, prefix: tuple[str, ...] = ()) -> list[d
         # NaN (a signal without a scaler) becomes None: JSON has no NaN
         out.append({k: (None if v[i] != v[i] else v[i]) for k, v in cols.items()})
     return out
+
+
+class FrozenPolicy(WeightUpdaterBase):
+    """The weight updater of an evaluation's multi-process collectors: the policy never changes,
+    so no weights are ever sent after the workers start (each gets the policy when it starts).
+
+    Passing it keeps torchrl 0.14's default for a multi-process collector, a
+    ``SharedMemWeightSyncScheme``, out of the workers. That scheme's ``__del__`` starts a queue
+    feeder thread when the garbage collector finalises it; seen here (2026-12-16, a 2-worker
+    ``MultiSyncCollector`` of the shipped checkpoint, ``py-spy dump`` of both workers after 14
+    minutes at 0 % CPU): each worker blocked in ``Thread.start`` inside
+    ``WeightSyncScheme.__del__`` -> ``SharedMemWeightSyncScheme.shutdown`` -> ``Queue.put``
+    during its start-up, and the parent waited for them forever.
+    """
+
+    def _get_server_weights(self):
+        return None
+
+    def _sync_weights_with_worker(self, *, worker_id=None, server_weights=None) -> None:
+        pass
 
 
 class EvaluationError(UatorchrlError, RuntimeError):
@@ -475,6 +496,7 @@ def run_episodes(
         if workers == 1:
             collector = Collector(fns[0], policy, **kw)
         else:
+            kw.setdefault("weight_updater", FrozenPolicy())
             collector = MultiSyncCollector(fns, policy, cat_results="stack", **kw)
         worker_dim = workers > 1
     folder = EpisodeFolder(seeds)

@@ -83,9 +83,9 @@ def sha256_file(path: str | os.PathLike) -> str:
 
 
 OPTIONAL_FINGERPRINT_KEYS: dict[str, tuple[str, ...]] = {
-    "greedy": (),
-    "ua-uncalibrated": ("selector_extra",),
-    "ua-calibrated": ("selector_extra",),
+    "greedy": ("variation",),
+    "ua-uncalibrated": ("selector_extra", "variation"),
+    "ua-calibrated": ("selector_extra", "variation"),
 }
 """Settings hashed only when set (not ``None``): added after the first results files, so the
 fingerprints of episodes that did not use them stay what they were."""

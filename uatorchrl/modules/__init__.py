@@ -1,4 +1,5 @@
-"""TensorDict modules of the policy: voxelizer, actor, temperature scaling, selection, decoder.
+"""TensorDict modules of the policy: voxelizer, actor, temperature scaling, selection, decoder,
+and the episode-success predictor that can run beside them.
 
 Examples:
     >>> from uatorchrl.modules import TemperatureScaler, UncertaintyAwareSelector
@@ -11,12 +12,21 @@ from uatorchrl.modules.actor import VoxelActor, VoxelActorConfig
 from uatorchrl.modules.decoder import KeyframeActionDecoder, decode_action, encode_action
 from uatorchrl.modules.instruction import WordEmbeddingEncoder
 from uatorchrl.modules.selector import SelectorOutput, UncertaintyAwareSelector, select_voxel
+from uatorchrl.modules.success_predictor import (
+    SuccessModel,
+    SuccessPredictor,
+    fit_success_predictor,
+    load_success_model,
+    save_success_model,
+)
 from uatorchrl.modules.temperature import TemperatureScaler
 from uatorchrl.modules.voxelizer import Voxelizer, voxelize
 
 __all__ = [
     "KeyframeActionDecoder",
     "SelectorOutput",
+    "SuccessModel",
+    "SuccessPredictor",
     "TemperatureScaler",
     "UncertaintyAwareSelector",
     "VoxelActor",
@@ -25,6 +35,9 @@ __all__ = [
     "WordEmbeddingEncoder",
     "decode_action",
     "encode_action",
+    "fit_success_predictor",
+    "load_success_model",
+    "save_success_model",
     "select_voxel",
     "voxelize",
 ]

@@ -1,0 +1,380 @@
+"""The failure-prediction report (uatorchrl/evaluation/failure_report.py, ``uatorchrl failure``)
+end to end on hand-made evaluation folders (no simulation), against independent computations:
+scikit-learn's logistic regression and roc_auc_score on the same rows, learn_then_test called
+directly, a numpy ECE, a numpy softmax and the Clopper-Pearson formula for the conformal sets."""
+
+from __future__ import annotations
+
+import inspect
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.stats import beta
+from sklearn.linear_model import LogisticRegression
+from sklearn.metrics import roc_auc_score
+from sklearn.preprocessing import StandardScaler
+
+from uatorchrl.calibration.selective import learn_then_test
+from uatorchrl.cli import main
+from uatorchrl.config import ConformalSetsConfig, FailureConfig, load_config
+from uatorchrl.errors import ConfigError
+from uatorchrl.evaluation.failure_report import (
+    ABLATIONS,
+    DEFAULT_FEATURES,
+    TranslationLogits,
+    conformal_report,
+    conformal_rows,
+    failure_report,
+    load_rollouts,
+)
+from uatorchrl.evaluation.store import (
+    EPISODES_FILE,
+    KEYFRAMES_FILE,
+    EpisodeLog,
+    fingerprint,
+    write_run_file,
+)
+from uatorchrl.heads import HEADS
+
+TASKS = ["PickCube-v1", "PushCube-v1"]
+STRATEGY = "ua-calibrated"
+
+
+def _sigmoid(x):
+    return 1.0 / (1.0 + np.exp(-x))
+
+
+def _folder(path, split: str, n_per_task: int, seed: int, checkpoint_sha256: str = "ab" * 32):
+    """An evaluation folder as ``uatorchrl evaluate`` writes it: run.json, then per episode its
+    keyframe block and its episode line; success depends on the episode's max probability."""
+    base = {"calib": 1_000_000, "test": 2_000_000}[split]
+    run = {
+        "checkpoint_sha256": checkpoint_sha256,
+        "temperatures_sha256": "cd" * 32,
+        "signal_temperatures_sha256": "cd" * 32,
+        "split": split,
+        "max_keyframes": 10,
+        "cameras": "default",
+        "tau": 5.0,
+        "distance": "euclidean",
+        "selection": "exact",
+        "search_size": None,
+        "selector_extra": None,
+        "tasks": TASKS,
+        "strategies": ["greedy", STRATEGY],
+        "seeds": list(range(base, base + n_per_task)),
+    }
+    write_run_file(path, run)
+    rng = np.random.default_rng(seed)
+    stale = {**run, "max_keyframes": 5}  # rows of an earlier run of other settings
+    kf_rows, ep_rows = [], []
+    for task in TASKS:
+        for s in run["seeds"]:
+            others = [
+                ("greedy", fingerprint(run, "greedy")),
+                (STRATEGY, fingerprint(stale, STRATEGY)),
+            ]
+            for strategy, fp in [(STRATEGY, fingerprint(run, STRATEGY))] + others * (s % 20 == 0):
+                quality = rng.normal()
+                success = bool(rng.uniform() < _sigmoid(4.0 * quality))
+                if strategy == "greedy" or fp != fingerprint(run, STRATEGY):
+                    success = False  # must never be read
+                tag = {"task": task, "strategy": strategy, "seed": s, "fingerprint": fp}
+                n_kf = int(rng.integers(2, 5))
+                for k in range(n_kf):
+                    mp = float(_sigmoid(quality + 0.3 * rng.normal()))
+                    row = {**tag, "signal_temperatures_sha256": run["signal_temperatures_sha256"]}
+                    row.update(
+                        keyframe=k, max_prob=mp, entropy=float(4 - 2 * mp + 0.2 * rng.normal())
+                    )
+                    row["calibrated/max_prob"] = float(np.clip(mp + 0.05 * rng.normal(), 0, 1))
+                    row["calibrated/entropy"] = row["entropy"] + 0.1
+                    row["neighbourhood_score"] = float(rng.uniform())  # pure noise
+                    for h in HEADS:
+                        row[f"confidence/{h}"] = mp if h == "translation" else float(rng.uniform())
+                        row[f"calibrated/confidence/{h}"] = row[f"confidence/{h}"]
+                    kf_rows.append(row)
+                ep_rows.append({**tag, "success": success, "keyframes": n_kf})
+    # one block each (fast: one fsync); every keyframe line is in the file before its episode's
+    for name, rows in ((KEYFRAMES_FILE, kf_rows), (EPISODES_FILE, ep_rows)):
+        log = EpisodeLog(path / name)
+        log.write_many(rows)
+        log.close()
+    return run
+
+
+@pytest.fixture(scope="module")
+def folders(tmp_path_factory):
+    root = tmp_path_factory.mktemp("failure")
+    _folder(root / "calib", "calib", 200, seed=1)
+    _folder(root / "test", "test", 120, seed=2)
+    return root
+
+
+@pytest.fixture(scope="module")
+def report(folders):
+    """The command run end to end, and what it wrote."""
+    out = folders / "out"
+    args = [f"calib={folders / 'calib'}", f"test={folders / 'test'}", f"out={out}"]
+    assert main(["failure", *args, "bootstrap=200", "epsilons=[0.2,0.3,0.4]"]) == 0
+    return json.loads((out / "uncertainty.json").read_text()), out
+
+
+def _episode_table(folder, model_features, predict):
+    """Per episode of the run's ua-calibrated rows (read from the raw files): failed, risk at
+    keyframe 0, max risk."""
+    run = json.loads((folder / "run.json").read_text())
+    fp = run["fingerprints"][STRATEGY]
+    success = {}
+    for line in (folder / EPISODES_FILE).read_text().splitlines():
+        r = json.loads(line)
+        if r["strategy"] == STRATEGY and r["fingerprint"] == fp:
+            success[(r["task"], r["seed"])] = r["success"]
+    first, worst = {}, {}
+    for line in (folder / KEYFRAMES_FILE).read_text().splitlines():
+        r = json.loads(line)
+        key = (r["task"], r["seed"])
+        if r["strategy"] != STRATEGY or r["fingerprint"] != fp:
+            continue
+        risk = 1.0 - predict(np.array([[r[f] for f in model_features]]))[0]
+        worst[key] = max(worst.get(key, -1.0), risk)
+        if r["keyframe"] == 0:
+            first[key] = risk
+    keys = sorted(success)
+    return (
+        keys,
+        np.array([not success[k] for k in keys]),
+        np.array([first[k] for k in keys]),
+        np.array([worst[k] for k in keys]),
+    )
+
+
+def test_schema_and_counts(report):
+    doc, out = report
+    for key in ("auroc_first_keyframe", "auroc_episode"):
+        assert set(doc[key]) >= {"value", "ci95"} and len(doc[key]["ci95"]) == 2
+        lo, hi = doc[key]["ci95"]
+        assert lo <= doc[key]["value"] <= hi
+    assert isinstance(doc["success_ece"], float) and doc["conformal_sets"] == []
+    assert [r["epsilon"] for r in doc["selective"]] == [0.2, 0.3, 0.4]
+    for r in doc["selective"]:
+        assert set(r) >= {
+            "epsilon",
+            "delta",
+            "threshold",
+            "test_failure_rate_accepted",
+            "test_accepted_share",
+        }
+    c = doc["counts"]  # only this run's ua-calibrated rows: greedy and stale rows are ignored
+    assert c["calib_episodes"] == 400 and c["test_episodes"] == 240
+    assert c["calib_fit_episodes"] == c["calib_ltt_episodes"] == 200 and not c["ltt_in_sample"]
+    assert 0.3 < c["test_failure_rate"] < 0.7
+    assert doc["model"]["features"] == list(DEFAULT_FEATURES)
+    for name in ("uncertainty.md", "success_model.json", "reliability_success.png"):
+        assert (out / name).stat().st_size > 0
+    for r in doc["selective"]:
+        assert (out / r["figure"]).read_bytes()[:4] == b"\x89PNG"
+    md = (out / "uncertainty.md").read_text()
+    assert "AUROC, first keyframe" in md and "## Ablation" in md and "## Selective" in md
+
+
+def test_model_and_aurocs_match_sklearn(report, folders):
+    doc, out = report
+    model = json.loads((out / "success_model.json").read_text())
+    feats = model["features"]
+    # refit independently: StandardScaler + LogisticRegression, each episode weighing the same
+    ltt = {tuple(e) for e in doc["ltt_episodes"]}
+    X, y, groups = [], [], []
+    calib = folders / "calib"
+    fp = json.loads((calib / "run.json").read_text())["fingerprints"][STRATEGY]
+    ok = {}
+    for line in (calib / EPISODES_FILE).read_text().splitlines():
+        r = json.loads(line)
+        if r["strategy"] == STRATEGY and r["fingerprint"] == fp:
+            ok[(r["task"], r["seed"])] = r["success"]
+    for line in (calib / KEYFRAMES_FILE).read_text().splitlines():
+        r = json.loads(line)
+        key = (r["task"], r["seed"])
+        if r["strategy"] == STRATEGY and r["fingerprint"] == fp and key not in ltt:
+            X.append([r[f] for f in feats])
+            y.append(int(ok[key]))
+            groups.append(key)
+    X, y = np.array(X), np.array(y)
+    counts = {g: groups.count(g) for g in set(groups)}
+    w = np.array([len(groups) / (len(counts) * counts[g]) for g in groups])
+    scaler = StandardScaler().fit(X)
+    clf = LogisticRegression(C=1.0, max_iter=1000).fit(scaler.transform(X), y, sample_weight=w)
+
+    def predict(x):
+        return clf.predict_proba(scaler.transform(x))[:, 1]
+
+    keys, failed, first, worst = _episode_table(folders / "test", feats, predict)
+    assert len(keys) == 240
+    assert doc["auroc_first_keyframe"]["value"] == pytest.approx(
+        roc_auc_score(failed, first), abs=1e-6
+    )
+    assert doc["auroc_episode"]["value"] == pytest.approx(roc_auc_score(failed, worst), abs=1e-6)
+    assert doc["auroc_episode"]["value"] > 0.75  # success is driven by max_prob
+    # ECE of P(success) at the first keyframe, 10 equal-width right-closed bins
+    p, ok_ = 1.0 - first, ~failed
+    edges = np.linspace(0.0, 1.0, 11)
+    b = np.clip(np.searchsorted(edges, p, side="left") - 1, 0, 9)
+    ece = sum(abs(ok_[b == i].mean() - p[b == i].mean()) * (b == i).mean() for i in set(b))
+    assert doc["success_ece"] == pytest.approx(ece, abs=1e-4)
+
+
+def test_ablation_grid(report):
+    doc, _ = report
+    rows = doc["ablation"]
+    assert rows[0]["name"] == "default" and len(rows) == 1 + len(ABLATIONS) == 12
+    assert len({tuple(r["features"]) for r in rows[1:]}) == len(ABLATIONS)
+    by = {r["name"]: r for r in rows}
+    signal = by["max_prob, raw, translation"]["auroc_episode"]["value"]
+    noise = by["neighbourhood_score, raw, translation"]["auroc_episode"]["value"]
+    assert signal > 0.75 and abs(noise - 0.5) < 0.15 and signal > noise + 0.15
+    for r in rows:
+        assert "skipped" not in r and r["auroc_first_keyframe"]["ci95"] is not None
+
+
+def test_learn_then_test_threshold_matches_a_direct_call(report, folders):
+    doc, out = report
+    from uatorchrl.modules.success_predictor import load_success_model
+
+    model = load_success_model(out / "success_model.json")
+    ltt = {tuple(e) for e in doc["ltt_episodes"]}
+    keys, failed, first, _ = _episode_table(
+        folders / "calib", model.features, model.success_probability
+    )
+    held = np.array([k in ltt for k in keys])
+    _, t_failed, t_first, _ = _episode_table(
+        folders / "test", model.features, model.success_probability
+    )
+    for row in doc["selective"]:
+        res = learn_then_test(first[held], failed[held], row["epsilon"], 0.1)
+        thr = res.threshold if math.isfinite(res.threshold) else None
+        assert row["threshold"] == pytest.approx(thr, rel=1e-12) and row["valid"] == res.valid
+        acc = t_first <= (res.threshold if thr is not None else -np.inf)
+        assert row["test_accepted_share"] == pytest.approx(acc.mean())
+        if acc.any():
+            assert row["test_failure_rate_accepted"] == pytest.approx(t_failed[acc].mean())
+    assert any(r["valid"] for r in doc["selective"])  # something is certified at 0.4
+
+
+def test_split_checks_and_cli_errors(folders, tmp_path, capsys):
+    calib, test = folders / "calib", folders / "test"
+    with pytest.raises(ConfigError, match=r"split='test'.*fitted on calib rollouts.*calib=<dir>"):
+        failure_report(test, test, tmp_path)
+    with pytest.raises(ConfigError, match=r"split='calib'.*judged on test rollouts.*test=<dir>"):
+        failure_report(calib, calib, tmp_path)
+    with pytest.raises(ConfigError, match="no run.json"):
+        load_rollouts(tmp_path, "calib", STRATEGY)
+    with pytest.raises(ConfigError, match="holds no 'ua-uncalibrated' episodes"):
+        load_rollouts(calib, "calib", "ua-uncalibrated")
+    assert main(["failure", f"calib={test}", f"test={calib}", f"out={tmp_path}"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "split='test'" in err and err.count("\n") == 1
+    # a test folder of another checkpoint is refused
+    other = tmp_path / "other"
+    _folder(other, "test", 5, seed=3, checkpoint_sha256="ff" * 32)
+    with pytest.raises(ConfigError, match=r"differ in \['checkpoint_sha256'\]"):
+        failure_report(calib, other, tmp_path)
+
+
+def test_config_defaults_are_the_functions_defaults():
+    cfg = load_config(FailureConfig)
+    params = inspect.signature(failure_report).parameters
+    for name in ("strategy", "epsilons", "delta", "bootstrap", "bins", "C", "isotonic"):
+        default = params[name].default
+        assert getattr(cfg, name) == (list(default) if isinstance(default, tuple) else default)
+    for name in ("ltt_holdout", "selective_risk", "bound", "min_accepted", "seed", "features"):
+        assert getattr(cfg, name) == params[name].default
+    c, params = ConformalSetsConfig(), inspect.signature(conformal_report).parameters
+    assert c.epsilons == list(params["epsilons"].default)
+    for name in ("calib_episodes", "test_episodes", "calibrated", "batch"):
+        assert getattr(c, name) == params[name].default
+
+
+def _logits(n: int, seed: int) -> TranslationLogits:
+    g = torch.Generator().manual_seed(seed)
+    logits = 2.0 * torch.randn(n, 4, 4, 4, generator=g)
+    target = torch.multinomial(torch.softmax(logits.reshape(n, -1) / 2.0, -1), 1, generator=g)
+    bounds = torch.tensor([0.0, 0.0, 0.0, 0.4, 0.4, 0.4]).expand(n, 6)  # 10 cm voxels
+    return TranslationLogits(logits, target[:, 0], bounds, torch.arange(n) // 4)
+
+
+def test_conformal_rows_against_a_hand_computation():
+    cal, test = _logits(60, 0), _logits(50, 1)
+    rows = conformal_rows("T", cal, test, [0.1, 0.2], temperature=2.0)
+
+    def probs(d):
+        z = d.logits.reshape(d.logits.shape[0], -1).double().numpy() / 2.0
+        e = np.exp(z - z.max(1, keepdims=True))
+        return e / e.sum(1, keepdims=True)
+
+    p_cal, p_test = probs(cal), probs(test)
+    s_cal = 1.0 - p_cal[np.arange(60), cal.target.numpy()]
+    s_test = 1.0 - p_test[np.arange(50), test.target.numpy()]
+    for row, eps in zip(rows, (0.1, 0.2)):
+        k = math.ceil(61 * (1 - eps) - 1e-9)  # 55 and 49
+        qhat = np.sort(s_cal)[k - 1]
+        covered = int((s_test <= qhat).sum())
+        size = (1.0 - p_test <= qhat).sum(1)
+        assert (row["k"], row["n"], row["n_calib"], row["covered"]) == (k, 50, 60, covered)
+        assert row["qhat"] == pytest.approx(qhat, abs=1e-6)
+        assert row["coverage"] == covered / 50
+        assert row["mean_set_voxels"] == pytest.approx(size.mean())
+        assert row["mean_set_cm3"] == pytest.approx(1000.0 * size.mean())
+        lo = beta.ppf(0.025, covered, 50 - covered + 1) if covered else 0.0
+        hi = beta.ppf(0.975, covered + 1, 50 - covered) if covered < 50 else 1.0
+        assert row["coverage_ci95"] == pytest.approx([lo, hi])
+        assert row["target_in_ci95"] == (lo <= 1 - eps <= hi)
+        assert (row["n_calib_episodes"], row["n_test_episodes"]) == (15, 13)
+
+
+def test_conformal_report_with_an_injected_source_fills_the_report(folders, tmp_path):
+    data = {
+        ("A", "calib"): _logits(40, 2),
+        ("A", "test"): _logits(30, 3),
+        ("B", "calib"): _logits(40, 4),
+        ("B", "test"): _logits(30, 5),
+    }
+    seen = []
+
+    def source(task, split, root, episodes):
+        seen.append((task, split, root, episodes))
+        return data[task, split]
+
+    temps = {"A": 2.0, "B": {h: 1.5 for h in HEADS}}
+    rows, inputs = conformal_report(
+        None, temps, "cal_root", "test_root", ["A", "B"], (0.2,), source=source
+    )
+    assert seen == [
+        ("A", "calib", "cal_root", 25),
+        ("A", "test", "test_root", None),
+        ("B", "calib", "cal_root", 25),
+        ("B", "test", "test_root", None),
+    ]
+    assert (
+        rows[0]
+        == conformal_rows("A", data["A", "calib"], data["A", "test"], [0.2], temperature=2.0)[0]
+    )
+    assert rows[1]["temperature"] == 1.5 and rows[1]["task"] == "B"
+    with pytest.raises(ConfigError, match="no temperature for B"):
+        conformal_report(None, {"A": 2.0}, "c", "t", ["A", "B"], source=source)
+    doc = failure_report(
+        folders / "calib",
+        folders / "test",
+        tmp_path,
+        bootstrap=0,
+        epsilons=(0.3,),
+        figures=False,
+        conformal_sets=rows,
+        conformal_inputs=inputs,
+    )
+    assert [(r["task"], r["epsilon"]) for r in doc["conformal_sets"]] == [("A", 0.2), ("B", 0.2)]
+    assert set(doc["conformal_sets"][0]) >= {"task", "epsilon", "coverage", "n", "mean_set_voxels"}
+    assert doc["auroc_episode"]["ci95"] is None  # bootstrap=0: no interval
+    assert "## Conformal voxel sets" in (tmp_path / "uncertainty.md").read_text()
