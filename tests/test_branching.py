@@ -1,9 +1,10 @@
 """Branching evaluation: the policy against each policy alone, the trees' bookkeeping on a fake
 deterministic world (no simulation), a replay that diverges, and real ManiSkill episodes of the
-shipped checkpoint branched against each strategy run alone."""
+shipped checkpoint branched against each strategy run alone (an abstaining one included)."""
 
 from __future__ import annotations
 
+import math
 import queue
 from pathlib import Path
 
@@ -14,7 +15,7 @@ from tensordict import TensorDict
 from uatorchrl.evaluation.branching import BranchBook, BranchDivergenceError, run_branching
 from uatorchrl.evaluation.rollout import EpisodeFolder, run_episodes
 from uatorchrl.lockstep import BranchingPolicy
-from uatorchrl.modules import TemperatureScaler, VoxelActor, VoxelActorConfig
+from uatorchrl.modules import SuccessModel, TemperatureScaler, VoxelActor, VoxelActorConfig
 from uatorchrl.policy import make_policy
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -270,6 +271,24 @@ def test_branching_equals_each_strategy_alone_on_the_shipped_checkpoint(pickcube
         for s in ("greedy", "ua-uncalibrated", "ua-calibrated")
     }
     task, seeds, mk = "PickCube-v1", [2_000_000, 2_000_001], 3
+    # ua-calibrated+abstain: a hand-made success model on the raw max probability, its
+    # threshold half-way between the two seeds' largest risks under ua-calibrated, so that one
+    # seed asks for help (at its first keyframe above it) and the other is accepted
+    base = {
+        r["seed"]: r for r in run_episodes(task, policies["ua-calibrated"], seeds, max_keyframes=mk)
+    }
+
+    def risk(row):  # 1 - sigmoid(8 * max_prob - 2), by hand
+        return 1 - 1 / (1 + math.exp(-(8 * row["max_prob"] - 2)))
+
+    peak = {x: max(risk(k) for k in r["keyframe_log"]) for x, r in base.items()}
+    assert peak[seeds[0]] != peak[seeds[1]]
+    thr = sum(peak.values()) / 2
+    model = SuccessModel(("max_prob",), mean=[0.0], scale=[1.0], coef=[8.0], intercept=-2.0)
+    policies["ua-calibrated+abstain"] = make_policy(
+        actor, "ua-calibrated+abstain", scaler=scaler, tau=5.0, success_model=model,
+        help_threshold=thr,
+    )  # fmt: skip
     finished = []
     got = run_branching(
         {(task, s): seeds for s in policies},
@@ -281,7 +300,11 @@ def test_branching_equals_each_strategy_alone_on_the_shipped_checkpoint(pickcube
     assert sorted(finished) == sorted((s, x) for s in policies for x in seeds)
     branched = 0
     for s, policy in policies.items():
-        alone = {r["seed"]: r for r in run_episodes(task, policy, seeds, max_keyframes=mk)}
+        alone = (
+            base
+            if s == "ua-calibrated"
+            else {r["seed"]: r for r in run_episodes(task, policy, seeds, max_keyframes=mk)}
+        )
         for res in got[task, s]:
             res = dict(res)
             branched += res.pop("branch") < res["keyframes"]
@@ -289,6 +312,29 @@ def test_branching_equals_each_strategy_alone_on_the_shipped_checkpoint(pickcube
             res.pop("elapsed_seconds"), want.pop("elapsed_seconds")
             assert res == want, (s, res["seed"])
     assert branched  # at least one strategy left another's episode
+    # the abstaining episodes against ua-calibrated's keyframe log: it asks at the first keyframe
+    # whose risk exceeds the threshold and ends there; an accepted one is ua-calibrated's episode
+    abstain = {r["seed"]: r for r in got[task, "ua-calibrated+abstain"]}
+    asked = 0
+    for x, ref in base.items():
+        at = next((k["keyframe"] for k in ref["keyframe_log"] if risk(k) > thr), None)
+        r = abstain[x]
+        if at is None:
+            assert "asked_for_help" not in r
+            assert (r["success"], r["keyframes"], r["digest"]) == (
+                ref["success"], ref["keyframes"], ref["digest"])  # fmt: skip
+        else:
+            asked += 1
+            assert r["asked_for_help"] and r["help_keyframe"] == at
+            assert r["keyframes"] == at + 1 and not r["success"] and not r["truncated"]
+            # the keyframes it decided are ua-calibrated's, plus the predictor's risk
+            for mine, theirs in zip(r["keyframe_log"], ref["keyframe_log"][: at + 1]):
+                assert mine.pop("risk") == pytest.approx(risk(theirs), abs=1e-6)
+                if mine["keyframe"] == at:  # nothing planned where it handed over
+                    assert mine.pop("planning_failed") is False
+                    theirs = {k: v for k, v in theirs.items() if k != "planning_failed"}
+                assert mine == theirs
+    assert asked == 1
 
 
 def test_study_env_rejects_seeds_and_videos():

@@ -378,3 +378,26 @@ def test_conformal_report_with_an_injected_source_fills_the_report(folders, tmp_
     assert set(doc["conformal_sets"][0]) >= {"task", "epsilon", "coverage", "n", "mean_set_voxels"}
     assert doc["auroc_episode"]["ci95"] is None  # bootstrap=0: no interval
     assert "## Conformal voxel sets" in (tmp_path / "uncertainty.md").read_text()
+
+
+def test_certifying_before_the_test_rollouts_gives_the_same_model_and_thresholds(report, folders):
+    # `uatorchrl failure test=null` (before any test episode: what a +abstain strategy deploys)
+    # must certify what the full report later certifies: no test rollout may move a threshold
+    doc, out = report
+    early = folders / "early"
+    args = [f"calib={folders / 'calib'}", "test=null", f"out={early}", "epsilons=[0.2,0.3,0.4]"]
+    assert main(["failure", *args, "bootstrap=200"]) == 0
+    first = json.loads((early / "uncertainty.json").read_text())
+    assert (early / "success_model.json").read_bytes() == (out / "success_model.json").read_bytes()
+    assert first["inputs"]["test"] is None and first["auroc_first_keyframe"] is None
+    assert first["ltt_episodes"] == doc["ltt_episodes"]
+    for a, b in zip(first["selective"], doc["selective"], strict=True):
+        assert (a["epsilon"], a["threshold"], a["valid"]) == (
+            b["epsilon"],
+            b["threshold"],
+            b["valid"],
+        )
+        assert a["calib_accepted_share"] == b["calib_accepted_share"]
+        assert a["test_accepted_share"] is None
+    assert first["settings"] == doc["settings"]
+    assert "calibration only" in (early / "uncertainty.md").read_text()

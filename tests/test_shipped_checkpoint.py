@@ -39,7 +39,8 @@ from uatorchrl.checkpoint import load_actor
 from uatorchrl.config import DEFAULT_CHECKPOINT
 from uatorchrl.modules.selector import UncertaintyAwareSelector
 from uatorchrl.modules.temperature import TemperatureScaler
-from uatorchrl.policy import STRATEGIES, make_policy
+from uatorchrl.policy import BASE_STRATEGIES as STRATEGIES
+from uatorchrl.policy import make_policy
 
 REPO = Path(__file__).resolve().parents[1]
 CHECKPOINT = REPO / DEFAULT_CHECKPOINT

@@ -122,3 +122,49 @@ def test_greedy_with_scaler_changes_no_action():
     assert plain["signals", "calibrated", "max_prob"].isnan().all()
     assert with_t["signals", "calibrated", "max_prob"] < with_t["signals", "max_prob"]
     assert with_t["signals", "max_prob"].equal(plain["signals", "max_prob"])
+
+
+def test_distractor_signals_against_a_loop_over_points():
+    from uatorchrl.modules.signals import distractor_signals
+
+    g = torch.Generator().manual_seed(3)
+    grid, bounds = 8, torch.tensor([[-0.2, -0.2, 0.0, 0.2, 0.2, 0.4]] * 5)
+    xyz = torch.rand(5, 200, 3, generator=g) * 0.4 + torch.tensor([-0.2, -0.2, 0.0])
+    label = torch.randint(0, 3, (5, 200), generator=g, dtype=torch.uint8)
+    label[3] = torch.where(label[3] == 2, 0, label[3])  # no distractor seen
+    label[4] = torch.where(label[4] == 1, 2, label[4])  # no task object seen
+    voxel = torch.randint(0, grid, (5, 3), generator=g)
+    out = distractor_signals(voxel, xyz, label, bounds, grid)
+    size = 0.4 / grid
+    for b in range(5):
+        c = [-0.2 + (int(voxel[b, 0]) + 0.5) * size, -0.2 + (int(voxel[b, 1]) + 0.5) * size,
+             (int(voxel[b, 2]) + 0.5) * size]  # fmt: skip
+        d = {1: math.inf, 2: math.inf}
+        for p, lab in zip(xyz[b].tolist(), label[b].tolist()):
+            if lab:
+                d[lab] = min(d[lab], 100 * math.dist(p, c))
+        for key, lab in (("distractor_cm", 2), ("task_cm", 1)):
+            got = float(out[key][b])
+            assert math.isnan(got) if d[lab] == math.inf else got == pytest.approx(d[lab], rel=1e-5)
+        on = d[2] <= 100 * size * math.sqrt(3) and not d[1] <= d[2]
+        assert float(out["on_distractor"][b]) == float(on)
+    assert math.isnan(float(out["distractor_cm"][3])) and float(out["on_distractor"][3]) == 0.0
+    assert math.isnan(float(out["task_cm"][4]))
+
+
+def test_signals_add_the_distractor_columns_only_when_the_cloud_is_labelled():
+    td = _td()
+    plain = UncertaintySignals()(td.clone())
+
+    def names(td):
+        return {k if isinstance(k, str) else "/".join(k) for k in td["signals"].keys(True, True)}
+
+    assert not any("distractor" in k for k in names(plain))
+    g = torch.Generator().manual_seed(4)
+    td.set(("observation", "point_cloud", "xyz"), torch.rand(3, 50, 3, generator=g) * 0.6 - 0.3)
+    td.set(("observation", "point_cloud", "label"), torch.full((3, 50), 2, dtype=torch.uint8))
+    out = UncertaintySignals()(td)
+    for voxel in ("argmax", "chosen"):
+        want = {f"{voxel}_distractor_cm", f"{voxel}_task_cm", f"{voxel}_on_distractor"}
+        assert want <= names(out)
+    assert torch.isnan(out["signals", "argmax_task_cm"]).all()  # no task object labelled

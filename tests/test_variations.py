@@ -258,10 +258,39 @@ def test_distractors_are_real_free_seen_and_reproducible(pickcube_env):
             near = np.linalg.norm(obstacles[:, :2] - xy, axis=1) < r + 0.005
             above = obstacles[:, 2] > 0.004  # above the table top
             assert (near & above).sum() > 10  # and an obstacle for collision-aware planning
+        # the cloud labels every distractor point 2 and the task's own objects 1
+        from uatorchrl.modules.signals import LABEL_KEY, distractor_signals
+
+        label = first.get(LABEL_KEY)
+        names = _names(env)
+        for i in torch.unique(seg[valid]).tolist():
+            name, got = names.get(int(i), ""), set(label[valid & (seg == i)].tolist())
+            if name.startswith("distractor_"):
+                assert got == {2}, name
+            elif name in ("cube", "goal_site"):
+                assert got == {1}, name
+            else:
+                assert got == {0}, name
+        assert LABEL_KEY in env.observation_spec.keys(True)
+        # a voxel at a distractor's centre is on it; the cube's voxel is on the task object
+        bounds = first["observation", "scene_bounds"]
+        lo, hi = bounds[:3].double(), bounds[3:].double()
+
+        def voxel(p):
+            return ((torch.as_tensor(p[:3], dtype=torch.float64) - lo) / (hi - lo) * 48).long()
+
+        xyz = first["observation", "point_cloud", "xyz"]
+        for d in info["distractors"]:
+            out = distractor_signals(voxel(d["pose"]), xyz, label, bounds, 48)
+            assert float(out["on_distractor"]) == 1.0 and float(out["distractor_cm"]) < 3.1
+        out = distractor_signals(voxel(u.cube.pose.p[0].numpy()), xyz, label, bounds, 48)
+        assert float(out["on_distractor"]) == 0.0 and float(out["task_cm"]) < 3.1
         again = _reset(env, 4)
         assert _same_obs(again, first) and env.variation_info() == info
         _reset(env, 5)
         assert env.variation_info()["distractors"] != info["distractors"]
+    assert LABEL_KEY not in _reset(env, 5).keys(True)  # off: the nominal cloud, no labels
+    assert LABEL_KEY not in env.observation_spec.keys(True)
 
 
 def test_camera_shift_moves_each_camera_by_the_stated_amount(pickcube_env):

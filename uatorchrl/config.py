@@ -39,6 +39,7 @@ __all__ = [
     "CONFIG_DIR",
     "DEFAULT_CHECKPOINT",
     "DEFAULT_DEMOS",
+    "AbstainConfig",
     "CalibrateConfig",
     "CollectorConfig",
     "ConformalSetsConfig",
@@ -309,6 +310,19 @@ class SweepConfig:
 
 
 @dataclass
+class AbstainConfig:
+    """The help request of the ``<strategy>+abstain`` strategies (``uatorchrl failure``'s output)."""
+
+    report: str | None = _help(
+        "uncertainty.json of `uatorchrl failure` on calib rollouts (threshold, rule, model)", None
+    )
+    epsilon: float = _help("whose certified threshold: the failure rate allowed when accepted", 0.2)
+    model: str | None = _help("success_model.json (null: the one beside the report)", None)
+    threshold: float | None = _help("a risk threshold instead of the report's (uncertified)", None)
+    rule: str | None = _help("first or max (null: the report's selective_risk)", None)
+
+
+@dataclass
 class EvaluateConfig:
     """``uatorchrl evaluate``: deployment strategies on held-out seeds, paired, resumable."""
 
@@ -322,13 +336,16 @@ class EvaluateConfig:
     )
     tasks: list[str] | None = _help("null: the tasks the checkpoint was trained on", None)
     strategies: list[str] = _help(
-        "greedy, ua-uncalibrated, ua-calibrated",
+        "greedy, ua-uncalibrated, ua-calibrated; any of them +abstain (needs abstain.*)",
         factory=lambda: ["greedy", "ua-uncalibrated", "ua-calibrated"],
     )
     episodes: int = _help("test seeds per task (the same seeds for every strategy)", 50)
     split: str = _help("seed split", "test")
     seed_offset: int = _help("first seed inside the split", 0)
     selector: SelectorConfig = _help("the uncertainty-aware selector", factory=SelectorConfig)
+    abstain: AbstainConfig = _help(
+        "the help request of the +abstain strategies", factory=AbstainConfig
+    )
     collector: CollectorConfig = _help("how episodes run", factory=CollectorConfig)
     cameras: str = _help("camera set of the keyframe env", "default")
     variation: VariationConfig = _help(
@@ -374,8 +391,10 @@ class FailureConfig:
     calib: str = _help(
         "`uatorchrl evaluate split=calib out=...` folder (fit and thresholds)", "outputs/calib"
     )
-    test: str = _help(
-        "`uatorchrl evaluate` folder of the test split (every reported number)", "outputs/evaluate"
+    test: str | None = _help(
+        "`uatorchrl evaluate` folder of the test split (every reported number); null: fit and "
+        "certify the thresholds only (before the test episodes, for a +abstain strategy)",
+        "outputs/evaluate",
     )
     out: str = _help("report directory (uncertainty.json, uncertainty.md, PNGs)", "outputs/failure")
     strategy: str = _help(

@@ -51,9 +51,27 @@ from uatorchrl.envs.study_env import ITEM_KEY, LEAD_KEY
 __all__ = ["LOCKSTEP_KEY", "BranchingPolicy", "LockstepPolicy", "agrees"]
 
 LOCKSTEP_KEY = "lockstep"
+HELP_KEY = "asked_for_help"  # uatorchrl.modules.help_request.HELP_KEY (tests check they match)
 _SHARED = ("observation", "task", "language_instruction", "logits", "voxel_grid", "keyframe")
-_OUTPUTS = ("action", "action_index", "neighbourhood_score", "signals")
+_OUTPUTS = (
+    "action",
+    "action_index",
+    "neighbourhood_score",
+    "signals",
+    HELP_KEY,
+    "risk",
+    "success_probability",
+)
 _DISCRETE = ("translation", "rotation", "gripper", "collision")
+
+
+def _outputs(sub: TensorDictBase) -> TensorDictBase:
+    """A strategy's outputs; ``"asked_for_help"`` is false for a policy that never asks (so every
+    strategy's outputs can be compared, and stacked, on it)."""
+    out = sub.select(*[k for k in _OUTPUTS if k in sub.keys()])
+    if HELP_KEY not in out.keys():
+        out.set(HELP_KEY, torch.zeros(*sub.batch_size, 1, dtype=torch.bool))
+    return out
 
 
 class LockstepPolicy(TensorDictModuleBase):
@@ -100,8 +118,7 @@ class LockstepPolicy(TensorDictModuleBase):
         shared = tensordict.select(*[k for k in _SHARED if k in keys])
         outs = {}
         for s in self.strategies:
-            sub = self.stages[s](shared.copy())  # shallow: the logits are not copied
-            outs[s] = sub.select(*[k for k in _OUTPUTS if k in sub.keys()])
+            outs[s] = _outputs(self.stages[s](shared.copy()))  # shallow: logits not copied
         tensordict.update(outs[self.lead])
         others = {s: o for s, o in outs.items() if s != self.lead}
         if others:
@@ -160,10 +177,7 @@ class BranchingPolicy(LockstepPolicy):
         work = self.shared(tensordict.copy())  # shallow: grid and logits land in the copy only
         keys = set(work.keys())
         shared = work.select(*[k for k in _SHARED if k in keys])
-        outs = []
-        for s in self.strategies:
-            sub = self.stages[s](shared.copy())
-            outs.append(sub.select(*[k for k in _OUTPUTS if k in sub.keys()]))
+        outs = [_outputs(self.stages[s](shared.copy())) for s in self.strategies]
         lead = tensordict.get(LEAD_KEY, None)
         n = batch.numel()
         if lead is None:
@@ -175,7 +189,12 @@ class BranchingPolicy(LockstepPolicy):
                     f"{LEAD_KEY} holds {idx.tolist()}, not indices of the strategies "
                     f"{self.strategies}"
                 )
-        executed = torch.stack(outs, 0).reshape(len(outs), n)[idx, torch.arange(n)]
+        # the keys every strategy writes (a help request's risk is only under its own key)
+        common = set.intersection(
+            *(set(o.keys(include_nested=True, leaves_only=True)) for o in outs)
+        )
+        stacked = torch.stack([o.select(*common) for o in outs], 0)
+        executed = stacked.reshape(len(outs), n)[idx, torch.arange(n)]
         result = executed.reshape(batch)
         result.set(LOCKSTEP_KEY, tensordict.empty().update(dict(zip(self.strategies, outs))))
         if self._blank is None:
@@ -184,8 +203,12 @@ class BranchingPolicy(LockstepPolicy):
 
 
 def agrees(tensordict: TensorDictBase, strategy: str) -> torch.Tensor:
-    """``[*B]`` bool: did ``strategy`` choose the lead's discrete action (every head)?"""
-    out = torch.ones(tensordict.batch_size, dtype=torch.bool)
+    """``[*B]`` bool: did ``strategy`` choose the lead's discrete action (every head) and the
+    same ``"asked_for_help"`` (a policy without one never asks)?"""
+    batch = tensordict.batch_size
+    no = torch.zeros(*batch, 1, dtype=torch.bool)
+    mine = tensordict.get((LOCKSTEP_KEY, strategy, HELP_KEY), no)
+    out = (mine.reshape(*batch, -1) == tensordict.get(HELP_KEY, no).reshape(*batch, -1)).all(-1)
     for h in _DISCRETE:
         mine = tensordict.get((LOCKSTEP_KEY, strategy, "action_index", h))
         lead = tensordict.get(("action_index", h))

@@ -5,7 +5,13 @@ paper's three deployment strategies:
 
 * ``"greedy"`` — argmax of every head (the pre-trained policy as is);
 * ``"ua-uncalibrated"`` — Algorithm 1 on the raw logits (T = 1);
-* ``"ua-calibrated"`` — Algorithm 1 on ``logits / T[task]`` (a fitted ``TemperatureScaler``).
+* ``"ua-calibrated"`` — Algorithm 1 on ``logits / T[task]`` (a fitted ``TemperatureScaler``);
+* ``"<strategy>+abstain"`` (``"ua-calibrated+abstain"``, ...) — the same policy followed by an
+  episode-success predictor and a help request: it hands the episode over (``"asked_for_help"``)
+  instead of acting when the predicted risk of failure crosses a certified threshold
+  (:class:`~uatorchrl.modules.success_predictor.SuccessPredictor`,
+  :class:`~uatorchrl.modules.help_request.HelpRequest`); an episode it accepts executes exactly
+  the actions of ``<strategy>``.
 
 The policy reads the env's observation keys (point cloud, proprio, scene bounds, instruction,
 task) and writes ``"action"`` (and the intermediate keys: ``"voxel_grid"``, ``("logits", h)``,
@@ -21,13 +27,35 @@ from tensordict.nn import TensorDictSequential
 
 from uatorchrl.modules.actor import VoxelActor
 from uatorchrl.modules.decoder import KeyframeActionDecoder
+from uatorchrl.modules.help_request import HelpRequest
 from uatorchrl.modules.selector import UncertaintyAwareSelector
 from uatorchrl.modules.signals import UncertaintySignals
+from uatorchrl.modules.success_predictor import SuccessModel, SuccessPredictor
 from uatorchrl.modules.temperature import TemperatureScaler
 from uatorchrl.modules.voxelizer import Voxelizer
 
-Strategy = Literal["greedy", "ua-uncalibrated", "ua-calibrated"]
-STRATEGIES: tuple[str, ...] = ("greedy", "ua-uncalibrated", "ua-calibrated")
+Strategy = Literal[
+    "greedy",
+    "ua-uncalibrated",
+    "ua-calibrated",
+    "greedy+abstain",
+    "ua-uncalibrated+abstain",
+    "ua-calibrated+abstain",
+]
+BASE_STRATEGIES: tuple[str, ...] = ("greedy", "ua-uncalibrated", "ua-calibrated")
+ABSTAIN = "+abstain"
+STRATEGIES: tuple[str, ...] = BASE_STRATEGIES + tuple(s + ABSTAIN for s in BASE_STRATEGIES)
+
+
+def base_strategy(strategy: str) -> str:
+    """The strategy whose actions ``strategy`` executes: ``"ua-calibrated+abstain"`` ->
+    ``"ua-calibrated"``; a base strategy is its own.
+
+    Examples:
+        >>> base_strategy("ua-calibrated+abstain"), base_strategy("greedy")
+        ('ua-calibrated', 'greedy')
+    """
+    return strategy[: -len(ABSTAIN)] if strategy.endswith(ABSTAIN) else strategy
 
 
 def make_policy(
@@ -39,13 +67,17 @@ def make_policy(
     tau: float | None = None,
     distance: str = "euclidean",
     selection: Literal["exact", "sparse", "restricted", "region"] = "exact",
+    success_model: SuccessModel | None = None,
+    help_threshold: float | None = None,
+    help_rule: Literal["first", "max"] = "max",
     **selector_kwargs,
 ) -> TensorDictSequential:
     """Build the deployed policy for one strategy.
 
     Args:
         actor: a (pre-trained) :class:`~uatorchrl.modules.actor.VoxelActor`; put in eval mode.
-        strategy: ``"greedy"``, ``"ua-uncalibrated"`` or ``"ua-calibrated"``.
+        strategy: ``"greedy"``, ``"ua-uncalibrated"``, ``"ua-calibrated"``, or one of them with
+            ``"+abstain"`` (then ``success_model`` and ``help_threshold`` are required).
         scaler: the fitted temperatures; required for ``"ua-calibrated"`` (it is made strict, so
             a task without a temperature is an error rather than a silent T = 1). Given to the
             other strategies, it changes no action: it only feeds the calibrated signals.
@@ -56,13 +88,20 @@ def make_policy(
         selection: ``"exact"`` (Algorithm 1), ``"sparse"`` (Algorithm 2), ``"restricted"``
             (Algorithm 1 over the voxels with ``p >= beta * max p``) or ``"region"`` (the most
             probable voxel of the heaviest connected region).
+        success_model, help_threshold, help_rule: an ``"+abstain"`` strategy's fitted
+            :class:`~uatorchrl.modules.success_predictor.SuccessModel` (features read from the
+            signals, the keyframe index from the env's ``"keyframe"``), its certified risk
+            threshold and the rule it was certified for (``"first"`` or ``"max"``,
+            :class:`~uatorchrl.modules.help_request.HelpRequest`).
         **selector_kwargs: passed to :class:`~uatorchrl.modules.selector.UncertaintyAwareSelector`:
             Algorithm 2's ``search_size``, ``search_step``, ...; ``beta``; ``region_threshold``,
             ``connectivity``; ``tau_cm``, ``search_size_cm`` (the voxel size then comes from
             ``("observation", "scene_bounds")``, as the voxelizer's box).
 
     Raises:
-        ValueError: an unknown strategy, or ``"ua-calibrated"`` without a scaler.
+        ValueError: an unknown strategy, ``"ua-calibrated"`` without a scaler, an ``"+abstain"``
+            strategy without a model or threshold (or a model on calibrated signals without a
+            scaler).
 
     Examples:
         >>> from uatorchrl.modules.actor import VoxelActorConfig
@@ -73,6 +112,21 @@ def make_policy(
     """
     if strategy not in STRATEGIES:
         raise ValueError(f"unknown strategy {strategy!r}; choose one of {STRATEGIES}")
+    abstain = strategy.endswith(ABSTAIN)
+    if abstain:
+        if success_model is None or help_threshold is None:
+            raise ValueError(
+                f"strategy {strategy!r} needs success_model= (load_success_model('<"
+                "success_model.json>'), `uatorchrl failure` writes it) and help_threshold= (its "
+                "certified threshold in uncertainty.json)"
+            )
+        if scaler is None and any(f.startswith("calibrated/") for f in success_model.features):
+            raise ValueError(
+                f"the success model reads calibrated signals {success_model.features}: pass "
+                "scaler= (the temperatures it was fitted with)"
+            )
+        signals = True  # the predictor reads them
+    strategy = base_strategy(strategy)
     cfg = actor.config
     actor.eval()
     modules = [Voxelizer(voxels=cfg.voxels), actor]
@@ -100,5 +154,8 @@ def make_policy(
     )
     if signals:
         modules.append(UncertaintySignals())
+    if abstain:
+        modules.append(SuccessPredictor(success_model, keyframe_key="keyframe"))
+        modules.append(HelpRequest(help_threshold, rule=help_rule))
     modules.append(KeyframeActionDecoder(cfg.voxels, cfg.rotation_bins))
     return TensorDictSequential(*modules)

@@ -120,7 +120,7 @@ def hoeffding_bentkus_p_value(k: Any, m: Any, epsilon: float) -> np.ndarray:
     ``m == 0``.
 
     Examples:
-        >>> float(hoeffding_bentkus_p_value(0, 3, 0.1))  # both terms: 0.9 ** 3 and e * 0.9 ** 3
+        >>> round(float(hoeffding_bentkus_p_value(0, 3, 0.1)), 12)  # 0.9 ** 3 and e * 0.9 ** 3
         0.729
         >>> round(float(hoeffding_bentkus_p_value(1, 10, 0.2)), 5)  # exp(-10 h(0.1, 0.2))
         0.69288

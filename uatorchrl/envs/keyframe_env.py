@@ -21,7 +21,10 @@ obstacles come from too.
 
 A planning failure is a failed keyframe: the arm and gripper stay, ``planning_failed`` is set,
 the keyframe counts against the budget; nothing raises. The episode ends at success
-(``terminated``) or after the task's keyframe budget (``truncated``).
+(``terminated``) or after the task's keyframe budget (``truncated``), or when the policy asks for
+help: an input ``"asked_for_help"`` that is true (:class:`~uatorchrl.modules.help_request.
+HelpRequest` writes it) ends the episode there (``terminated``, success as it stands) without
+executing the action.
 
 Action (``"action"``, float32 ``[9]``): ``x, y, z`` (world frame, metres; clipped to the task's
 scene bounds), quaternion ``qw, qx, qy, qz`` (normalised; with ``strict_quaternion=True`` a norm
@@ -76,6 +79,12 @@ from uatorchrl.envs.variations import (
 )
 
 ACTION_DIM = 9
+LABEL_TASK, LABEL_DISTRACTOR = 1, 2
+"""Values of ``("observation", "point_cloud", "label")`` (only with distractors): a point of the
+task's own objects, of a distractor (0: robot, table, floor, invalid)."""
+HELP_KEY = "asked_for_help"
+"""An optional input of :meth:`ManiSkillKeyframeEnv.step` (``[1]`` bool): hand the episode over
+instead of executing the action (:data:`uatorchrl.modules.help_request.HELP_KEY`)."""
 _GROUND = "ground"
 _TABLE = "table-workspace"  # ManiSkill's TableSceneBuilder
 _TABLE_HEIGHT = 0.9196429  # the table top is z = 0, the floor z = -_TABLE_HEIGHT
@@ -443,15 +452,22 @@ class ManiSkillKeyframeEnv(EnvBase):
         self._make_specs()
 
     # ------------------------------------------------------------------ specs
+    def _labels_points(self) -> bool:
+        """Whether the cloud carries per-point labels (``"label"``): only with distractors."""
+        return self.variation is not None and self.variation.distractors is not None
+
     def _make_specs(self) -> None:
         n = self.n_points
+        cloud = {
+            "xyz": Unbounded(shape=(n, 3), dtype=torch.float32),
+            "rgb": Unbounded(shape=(n, 3), dtype=torch.uint8),
+            "valid": Categorical(2, shape=(n,), dtype=torch.bool),
+        }
+        if self._labels_points():
+            cloud["label"] = Categorical(3, shape=(n,), dtype=torch.uint8)
         self.observation_spec = Composite(
             observation=Composite(
-                point_cloud=Composite(
-                    xyz=Unbounded(shape=(n, 3), dtype=torch.float32),
-                    rgb=Unbounded(shape=(n, 3), dtype=torch.uint8),
-                    valid=Categorical(2, shape=(n,), dtype=torch.bool),
-                ),
+                point_cloud=Composite(**cloud),
                 proprio=Unbounded(shape=(4,), dtype=torch.float32),
                 tcp_pose=Unbounded(shape=(7,), dtype=torch.float32),
                 scene_bounds=Unbounded(shape=(6,), dtype=torch.float32),
@@ -538,6 +554,9 @@ class ManiSkillKeyframeEnv(EnvBase):
         xyz = torch.where(valid[:, None], points, torch.zeros(()))
         rgb = torch.where(valid[:, None], pc["rgb"][0].cpu(), torch.zeros((), dtype=torch.uint8))
         self._last_cloud = (points, seg, valid)
+        cloud = {"xyz": xyz.contiguous(), "rgb": rgb.contiguous(), "valid": valid}
+        if self._labels_points():
+            cloud["label"] = self._point_labels(seg, valid)
         qpos = self._env.agent.robot.get_qpos()[0].cpu()
         t = self._keyframe
         # PerAct's time feature, 1 at the first keyframe, -1 at the last one the policy acts on
@@ -550,11 +569,7 @@ class ManiSkillKeyframeEnv(EnvBase):
         return TensorDict(
             {
                 "observation": {
-                    "point_cloud": {
-                        "xyz": xyz.contiguous(),
-                        "rgb": rgb.contiguous(),
-                        "valid": valid,
-                    },
+                    "point_cloud": cloud,
                     "proprio": proprio,
                     "tcp_pose": self._tcp_pose(),
                     "scene_bounds": self._bounds.clone(),
@@ -567,12 +582,27 @@ class ManiSkillKeyframeEnv(EnvBase):
             batch_size=[],
         )
 
+    def _point_labels(self, seg: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """``[N]`` uint8: :data:`LABEL_DISTRACTOR` for a distractor's points,
+        :data:`LABEL_TASK` for the task's own objects (and shown goal markers), 0 for the robot,
+        the table, the floor and invalid points."""
+        out = torch.zeros(seg.shape, dtype=torch.uint8)
+        for i, actor in self._env.segmentation_id_map.items():
+            name = getattr(actor, "name", "")
+            if name.startswith(DISTRACTOR_PREFIX):
+                out[seg == i] = LABEL_DISTRACTOR
+            elif name not in (_GROUND, _TABLE) and not name.startswith("panda_") and i != 0:
+                out[seg == i] = LABEL_TASK
+        out[~valid] = 0
+        return out
+
     # ------------------------------------------------------------------ variations
     def set_variation(self, variation: Variation | str | dict | None) -> None:
         """Vary the episodes from the next reset on (the current one keeps its variation; the
         scene is rebuilt at every reset); ``None`` turns variations off (the nominal env, bit for
         bit). Takes what ``variation=`` takes."""
         self.variation = resolve_variation(variation)
+        self._make_specs()  # distractors add the cloud's per-point labels
 
     def variation_info(self) -> dict | None:
         """What the current episode varies, as JSON-able data (``None``: nothing, or no reset
@@ -747,6 +777,9 @@ class ManiSkillKeyframeEnv(EnvBase):
         return not (isinstance(res, int) and res == -1)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        ask = tensordict.get(HELP_KEY, None)
+        if ask is not None and bool(ask.any()):
+            return self._hand_over()
         p, q, gripper_open, ignore_collisions = self.check_action(tensordict.get("action"))
         reached = self._move(p, q, ignore_collisions)
         if reached:
@@ -770,6 +803,20 @@ class ManiSkillKeyframeEnv(EnvBase):
         self._video.frame()
         if success or truncated:
             self._video.finish()
+        return out
+
+    def _hand_over(self) -> TensorDictBase:
+        """The policy asked for help: the episode ends here, nothing is executed (the scene, the
+        keyframe counter and the success flag stay as they are)."""
+        success = self.success()
+        out = self.observe()
+        out.set("success", torch.tensor([success]))
+        out.set("planning_failed", torch.zeros(1, dtype=torch.bool))
+        out.set("reward", torch.tensor([float(success)], dtype=torch.float32))
+        out.set("terminated", torch.ones(1, dtype=torch.bool))
+        out.set("truncated", torch.zeros(1, dtype=torch.bool))
+        out.set("done", torch.ones(1, dtype=torch.bool))
+        self._video.finish()
         return out
 
     def close(self, *, raise_if_closed: bool = True) -> None:

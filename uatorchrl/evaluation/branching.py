@@ -90,7 +90,7 @@ from uatorchrl.evaluation.rollout import (
     FrozenPolicy,
     _keyframe_rows,
 )
-from uatorchrl.lockstep import _DISCRETE, LOCKSTEP_KEY, BranchingPolicy, agrees
+from uatorchrl.lockstep import _DISCRETE, HELP_KEY, LOCKSTEP_KEY, BranchingPolicy, agrees
 
 __all__ = ["BranchBook", "BranchDivergenceError", "run_branching"]
 
@@ -152,6 +152,8 @@ def _obs_hash(row: TensorDictBase) -> str:
 
 def _discrete(row: TensorDictBase, strategy: str) -> tuple[int, ...]:
     parts = [row.get((LOCKSTEP_KEY, strategy, "action_index", h)).reshape(-1) for h in _DISCRETE]
+    asked = row.get((LOCKSTEP_KEY, strategy, HELP_KEY), None)  # absent: never asks
+    parts.append(torch.zeros(1) if asked is None else asked.reshape(-1))
     return tuple(torch.cat([p.long() for p in parts]).tolist())
 
 
@@ -327,10 +329,14 @@ class BranchBook:
             node.planning_failures += int(failed[i])
             node.actions.append(row.get("action").reshape(-1).tolist())
             if done[i]:
-                finished += self._finish(node, k + 1, bool(success[i]), bool(truncated[i]))
+                asked = row.get(HELP_KEY, None)
+                asked = asked is not None and bool(asked.any())
+                finished += self._finish(node, k + 1, bool(success[i]), bool(truncated[i]), asked)
         return finished
 
-    def _finish(self, node: _Node, keyframes: int, success: bool, truncated: bool):
+    def _finish(
+        self, node: _Node, keyframes: int, success: bool, truncated: bool, asked: bool = False
+    ):
         del self.nodes[node.id]
         digest = node.digest.hexdigest()[:16]
         elapsed = round(time.perf_counter() - self._t0, 2)
@@ -346,6 +352,9 @@ class BranchBook:
                 "planning_failures": node.planning_failures,
                 "changed": track.changed,
             }
+            if asked:  # as run_episodes: only an episode that handed over carries the keys
+                res["asked_for_help"] = True
+                res["help_keyframe"] = keyframes - 1
             if track.log:
                 res["keyframe_log"] = track.log
             res["digest"] = digest

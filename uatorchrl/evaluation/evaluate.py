@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from uatorchrl.checkpoint import check_tasks, read_checkpoint
-from uatorchrl.config import EvaluateConfig
+from uatorchrl.config import AbstainConfig, EvaluateConfig
 from uatorchrl.data.splits import check_split, split_seeds
 from uatorchrl.envs.tasks import task_names
 from uatorchrl.errors import ConfigError
@@ -103,7 +103,7 @@ def resolve(cfg: EvaluateConfig) -> dict[str, Any]:
         uatorchrl.checkpoint.CheckpointError: a missing, corrupt or mismatched checkpoint.
     """
     from uatorchrl.modules import TemperatureScaler
-    from uatorchrl.policy import STRATEGIES
+    from uatorchrl.policy import STRATEGIES, base_strategy
 
     ckpt_path = Path(cfg.checkpoint)
     ckpt = read_checkpoint(ckpt_path)
@@ -192,7 +192,7 @@ def resolve(cfg: EvaluateConfig) -> dict[str, Any]:
                 signal_sha = sha256_file(temps)
         except (ValueError, KeyError, json.JSONDecodeError):
             signal_sha = None  # unreadable here; ua-calibrated (if asked) reports it below
-    if "ua-calibrated" in strategies:
+    if "ua-calibrated" in {base_strategy(s) for s in strategies}:
         if not Path(temps).is_file():
             raise ConfigError(
                 f"temperature file {temps} not found (needed by ua-calibrated); run "
@@ -206,6 +206,14 @@ def resolve(cfg: EvaluateConfig) -> dict[str, Any]:
                 f"calibrate checkpoint={ckpt_path} tasks=[{','.join(missing)}]`"
             )
         temps_sha = sha256_file(temps)
+    abstain = None
+    if any(s != base_strategy(s) for s in strategies):
+        abstain = resolve_abstain(cfg.abstain)
+        if abstain["calibrated_features"] and signal_sha is None:
+            raise ConfigError(
+                f"the success model {abstain['model']} reads calibrated signals, but {temps} "
+                f"does not cover the tasks {tasks}: set temperatures=<the file it was fitted with>"
+            )
     off = int(cfg.seed_offset)
     return {
         "checkpoint": str(ckpt_path),
@@ -236,12 +244,99 @@ def resolve(cfg: EvaluateConfig) -> dict[str, Any]:
         "cameras": cfg.cameras,
         # the deployment variation (None: the nominal env; a fingerprint input only when set)
         "variation": variation.to_dict() if variation is not None else None,
+        # the +abstain strategies' help request (what their fingerprints hash) and its sources
+        "abstain": None
+        if abstain is None
+        else {k: abstain[k] for k in ("model_sha256", "threshold", "rule")},
+        "abstain_source": None
+        if abstain is None
+        else {k: abstain[k] for k in ("model", "report", "epsilon")},
         "video": cfg.video,
         "out": cfg.out,
         "threads": cfg.threads,
         "bootstrap": cfg.bootstrap,
         "logger": cfg.logger,
         "progress": cfg.progress,
+    }
+
+
+def resolve_abstain(cfg: AbstainConfig) -> dict[str, Any]:
+    """The help request of the ``+abstain`` strategies: success model, threshold and rule.
+
+    From ``cfg.report`` (``uatorchrl failure``'s ``uncertainty.json``): the threshold Learn then
+    Test certified at ``cfg.epsilon``, the ``selective_risk`` it was certified for and the
+    ``success_model.json`` beside it; ``cfg.threshold``, ``cfg.rule`` and ``cfg.model`` replace
+    them (a threshold given by hand carries no certificate).
+
+    Returns:
+        ``{"model", "model_sha256", "threshold", "rule", "report", "epsilon",
+        "calibrated_features"}``.
+
+    Raises:
+        ConfigError: no report and no threshold, a report without a certified threshold at
+            ``epsilon``, a missing or unreadable model, an unknown rule.
+    """
+    from uatorchrl.evaluation.failure_report import MODEL_FILE
+    from uatorchrl.modules import load_success_model
+    from uatorchrl.modules.help_request import HELP_RULES
+
+    threshold, rule, model = cfg.threshold, cfg.rule, cfg.model
+    if cfg.report is not None:
+        path = Path(cfg.report)
+        try:
+            report = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as err:
+            raise ConfigError(
+                f"abstain.report {path} is not a readable uncertainty.json ({err}); run "
+                "`uatorchrl failure` on calib rollouts first"
+            ) from err
+        rule = rule or report.get("settings", {}).get("selective_risk")
+        model = model or str(path.parent / MODEL_FILE)
+        if threshold is None:
+            rows = [
+                r
+                for r in report.get("selective", [])
+                if abs(float(r["epsilon"]) - cfg.epsilon) < 1e-9
+            ]
+            have = [r["epsilon"] for r in report.get("selective", [])]
+            if not rows:
+                raise ConfigError(
+                    f"{path} has no selective threshold at abstain.epsilon={cfg.epsilon:g} "
+                    f"(it has {have}): pick one of those or rerun `uatorchrl failure "
+                    f"epsilons=[{cfg.epsilon:g}]`"
+                )
+            if not rows[0].get("valid") or rows[0].get("threshold") is None:
+                raise ConfigError(
+                    f"{path}: Learn then Test certified no threshold at epsilon "
+                    f"{cfg.epsilon:g} ({rows[0].get('reason')}); allow a larger abstain.epsilon "
+                    "or record more calibration rollouts"
+                )
+            threshold = float(rows[0]["threshold"])
+    if threshold is None:
+        raise ConfigError(
+            "the +abstain strategies need a risk threshold: abstain.report=<uncertainty.json> "
+            "(`uatorchrl failure`) or abstain.threshold=<risk>"
+        )
+    rule = rule or "max"
+    if rule not in HELP_RULES:
+        raise ConfigError(f"abstain.rule must be one of {HELP_RULES}, got {rule!r}")
+    if model is None or not Path(model).is_file():
+        raise ConfigError(
+            f"success model {model} not found: set abstain.model=<success_model.json> "
+            "(`uatorchrl failure` writes it beside uncertainty.json)"
+        )
+    try:
+        features = load_success_model(model).features
+    except (OSError, ValueError, KeyError) as err:
+        raise ConfigError(f"abstain.model {model} is not a success model: {err}") from err
+    return {
+        "model": str(model),
+        "model_sha256": sha256_file(model),
+        "threshold": float(threshold),
+        "rule": rule,
+        "report": cfg.report,
+        "epsilon": cfg.epsilon if cfg.threshold is None and cfg.report else None,
+        "calibrated_features": any(f.startswith("calibrated/") for f in features),
     }
 
 
@@ -256,8 +351,8 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
 
     from uatorchrl.checkpoint import load_actor
     from uatorchrl.evaluation.rollout import run_episodes
-    from uatorchrl.modules import TemperatureScaler
-    from uatorchrl.policy import make_policy
+    from uatorchrl.modules import TemperatureScaler, load_success_model
+    from uatorchrl.policy import base_strategy, make_policy
 
     run = resolve(cfg)
     if run["threads"]:
@@ -277,9 +372,17 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
     actor, _ = load_actor(run["checkpoint"])
     scaler = (
         TemperatureScaler.load(run["temperatures"])
-        if "ua-calibrated" in run["strategies"] or run["signal_temperatures_sha256"]
+        if "ua-calibrated" in {base_strategy(s) for s in run["strategies"]}
+        or run["signal_temperatures_sha256"]
         else None
     )
+    help_kwargs = {}
+    if run["abstain"] is not None:
+        help_kwargs = {
+            "success_model": load_success_model(run["abstain_source"]["model"]),
+            "help_threshold": run["abstain"]["threshold"],
+            "help_rule": run["abstain"]["rule"],
+        }
     log = EpisodeLog(out / EPISODES_FILE)
     kf_log = EpisodeLog(out / KEYFRAMES_FILE)
     bar = tqdm(total=n_all, initial=n_all - n_todo, disable=not run["progress"], desc="episodes")
@@ -311,6 +414,7 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
             tau=None if "tau_cm" in extra else run["tau"],
             distance=run["distance"],
             selection=run["selection"],
+            **(help_kwargs if strategy != base_strategy(strategy) else {}),
             **sel_kwargs,
             **extra,
         )

@@ -365,7 +365,7 @@ def _fit(rollouts: Rollouts, keep: np.ndarray, features: Sequence[str], C: float
 
 def failure_report(
     calib_dir: str | os.PathLike,
-    test_dir: str | os.PathLike,
+    test_dir: str | os.PathLike | None,
     out: str | os.PathLike,
     *,
     strategy: str = "ua-calibrated",
@@ -389,7 +389,10 @@ def failure_report(
 
     Args:
         calib_dir: ``uatorchrl evaluate`` folder of the ``calib`` split (fit and threshold).
-        test_dir: ``uatorchrl evaluate`` folder of the ``test`` split (every reported number).
+        test_dir: ``uatorchrl evaluate`` folder of the ``test`` split (every reported number);
+            ``None``: fit and certify only (the model and the thresholds an ``+abstain``
+            strategy deploys, chosen before any test episode runs; every test number is
+            ``None`` and the ablation empty).
         out: where ``uncertainty.json``, ``uncertainty.md``, the model and the PNGs go.
         strategy: whose episodes to read (the same in both folders).
         features: the predictor's features (keyframe-log columns); default
@@ -450,8 +453,9 @@ def failure_report(
             f"epsilons={epsilons}, delta={delta}"
         )
     calib = load_rollouts(calib_dir, "calib", strategy)
-    test = load_rollouts(test_dir, "test", strategy)
-    _check_same_policy(calib, test)
+    test = None if test_dir is None else load_rollouts(test_dir, "test", strategy)
+    if test is not None:
+        _check_same_policy(calib, test)
     held = _ltt_holdout(calib.episodes, ltt_holdout, seed)
     fit_part = ~held if held.any() else np.ones_like(held)
     ltt_part = held if held.any() else np.ones_like(held)
@@ -479,8 +483,16 @@ def failure_report(
     # Fit, score
     model = fit(features)
     save_success_model(model, out / MODEL_FILE)
-    te = score(model, test)
     lt = score(model, calib, ltt_part)
+    if test is None:
+        return _certify_only(
+            calib, model, lt, fit_part, ltt_part, held, out, locals_for_settings=dict(
+                strategy=strategy, features=features, epsilons=epsilons, delta=delta,
+                bootstrap=bootstrap, bins=bins, C=C, isotonic=isotonic, ltt_holdout=ltt_holdout,
+                selective_risk=selective_risk, bound=bound, min_accepted=min_accepted, seed=seed,
+            ), conformal_sets=conformal_sets, conformal_inputs=conformal_inputs, figures=figures,
+        )  # fmt: skip
+    te = score(model, test)
     p_first = 1.0 - te.first
     reliability = success_reliability(p_first, ~te.failed, n_bins=bins)
     if figures:
@@ -538,29 +550,15 @@ def failure_report(
                 title=f"{strategy}: epsilon = {eps:g}, delta = {delta:g} ({selective_risk} risk)",
             )
         ci = binomial_interval(ev.n_failed, ev.n_accepted)
-        selective.append(
-            {
-                "epsilon": eps,
-                "delta": float(delta),
-                "threshold": _num(res.threshold),
-                "test_failure_rate_accepted": _num(ev.failure_rate),
-                "test_accepted_share": ev.accepted_share,
-                "test_failure_rate_accepted_ci95": None if ci is None else list(ci),
-                "test_n_accepted": ev.n_accepted,
-                "test_n_failed": ev.n_failed,
-                "test_failure_rate_all": ev.failure_rate_all,
-                "valid": res.valid,
-                "calib_n": res.n,
-                "calib_accepted_share": res.accepted_share,
-                "calib_failure_rate_accepted": res.n_failed / res.n_accepted
-                if res.n_accepted
-                else None,
-                "min_accepted": res.min_accepted,
-                "bound": res.bound,
-                "reason": res.reason,
-                "figure": png.name if figures else None,
-            }
-        )
+        test_part = {
+            "test_failure_rate_accepted": _num(ev.failure_rate),
+            "test_accepted_share": ev.accepted_share,
+            "test_failure_rate_accepted_ci95": None if ci is None else list(ci),
+            "test_n_accepted": ev.n_accepted,
+            "test_n_failed": ev.n_failed,
+            "test_failure_rate_all": ev.failure_rate_all,
+        }
+        selective.append(_selective_row(eps, delta, res, test_part, png.name if figures else None))
 
     # Per task (episode risk), counts
     per_task: dict[str, dict[str, Any]] = {}
@@ -587,13 +585,7 @@ def failure_report(
         "ablation": ablation,
         "per_task": per_task,
         "counts": {
-            "calib_episodes": len(calib.episodes),
-            "calib_fit_episodes": int(fit_part.sum()),
-            "calib_ltt_episodes": int(ltt_part.sum()),
-            "ltt_in_sample": not bool(held.any()),
-            "calib_keyframes": len(calib.keyframes),
-            "calib_failure_rate": float(np.mean([not e["success"] for e in calib.episodes])),
-            "calib_episodes_without_keyframes": calib.dropped,
+            **_calib_counts(calib, fit_part, ltt_part, held),
             "test_episodes": len(test.episodes),
             "test_keyframes": len(test.keyframes),
             "test_failure_rate": float(te.failed.mean()),
@@ -603,21 +595,21 @@ def failure_report(
         "ltt_episodes": sorted(
             [e["task"], e["seed"]] for e, h in zip(calib.episodes, ltt_part) if h
         ),
-        "settings": {
-            "strategy": strategy,
-            "features": list(features),
-            "epsilons": epsilons,
-            "delta": float(delta),
-            "bootstrap": bootstrap,
-            "bins": bins,
-            "C": C if math.isfinite(C) else "inf",
-            "isotonic": bool(isotonic),
-            "ltt_holdout": float(ltt_holdout),
-            "selective_risk": selective_risk,
-            "bound": bound,
-            "min_accepted": min_accepted,
-            "seed": seed,
-        },
+        "settings": _settings(
+            strategy=strategy,
+            features=features,
+            epsilons=epsilons,
+            delta=delta,
+            bootstrap=bootstrap,
+            bins=bins,
+            C=C,
+            isotonic=isotonic,
+            ltt_holdout=ltt_holdout,
+            selective_risk=selective_risk,
+            bound=bound,
+            min_accepted=min_accepted,
+            seed=seed,
+        ),  # fmt: skip
         "inputs": {
             "calib": {"folder": str(calib.folder), **_provenance(calib)},
             "test": {"folder": str(test.folder), **_provenance(test)},
@@ -626,6 +618,133 @@ def failure_report(
     }
     (out / REPORT_FILE).write_text(json.dumps(doc, indent=1, allow_nan=False))
     (out / TABLES_FILE).write_text(_markdown(doc))
+    return doc
+
+
+def _calib_counts(calib, fit_part, ltt_part, held) -> dict[str, Any]:
+    """The calibration half of the report's ``counts``."""
+    return {
+        "calib_episodes": len(calib.episodes),
+        "calib_fit_episodes": int(fit_part.sum()),
+        "calib_ltt_episodes": int(ltt_part.sum()),
+        "ltt_in_sample": not bool(held.any()),
+        "calib_keyframes": len(calib.keyframes),
+        "calib_failure_rate": float(np.mean([not e["success"] for e in calib.episodes])),
+        "calib_episodes_without_keyframes": calib.dropped,
+    }
+
+
+def _selective_row(eps, delta, res, test_part: dict[str, Any], figure) -> dict[str, Any]:
+    """One ``selective`` entry: the certified threshold, its test numbers, its calib numbers."""
+    return {
+        "epsilon": eps,
+        "delta": float(delta),
+        "threshold": _num(res.threshold),
+        **test_part,
+        "valid": res.valid,
+        "calib_n": res.n,
+        "calib_accepted_share": res.accepted_share,
+        "calib_failure_rate_accepted": res.n_failed / res.n_accepted if res.n_accepted else None,
+        "min_accepted": res.min_accepted,
+        "bound": res.bound,
+        "reason": res.reason,
+        "figure": figure,
+    }
+
+
+def _settings(**kw: Any) -> dict[str, Any]:
+    """The report's ``settings`` block."""
+    return {
+        "strategy": kw["strategy"],
+        "features": list(kw["features"]),
+        "epsilons": list(kw["epsilons"]),
+        "delta": float(kw["delta"]),
+        "bootstrap": kw["bootstrap"],
+        "bins": kw["bins"],
+        "C": kw["C"] if math.isfinite(kw["C"]) else "inf",
+        "isotonic": bool(kw["isotonic"]),
+        "ltt_holdout": float(kw["ltt_holdout"]),
+        "selective_risk": kw["selective_risk"],
+        "bound": kw["bound"],
+        "min_accepted": kw["min_accepted"],
+        "seed": kw["seed"],
+    }
+
+
+def _certify_only(
+    calib, model, lt, fit_part, ltt_part, held, out: Path, *, locals_for_settings,
+    conformal_sets, conformal_inputs, figures: bool,
+) -> dict[str, Any]:  # fmt: skip
+    """``failure_report`` without test rollouts: the model and the Learn-then-Test thresholds."""
+    from uatorchrl.calibration.selective import learn_then_test, plot_risk_coverage
+
+    st = _settings(**locals_for_settings)
+    ltt_risk = lt.first if st["selective_risk"] == "first" else lt.max
+    selective = []
+    for eps in st["epsilons"]:
+        res = learn_then_test(
+            ltt_risk, lt.failed, eps, st["delta"], bound=st["bound"],
+            min_accepted=st["min_accepted"],
+        )  # fmt: skip
+        png = out / f"risk_coverage_eps{eps:g}.png"
+        if figures:
+            plot_risk_coverage(
+                ltt_risk, lt.failed, png, epsilon=eps,
+                threshold=res.threshold if res.valid else None,
+                title=f"{st['strategy']}: epsilon = {eps:g}, delta = {st['delta']:g} "
+                f"({st['selective_risk']} risk, calib)",
+            )  # fmt: skip
+        test_part = dict.fromkeys(
+            ("test_failure_rate_accepted", "test_accepted_share", "test_failure_rate_accepted_ci95")
+        )
+        selective.append(
+            _selective_row(eps, st["delta"], res, test_part, png.name if figures else None)
+        )
+    doc: dict[str, Any] = {
+        "auroc_first_keyframe": None,
+        "auroc_episode": None,
+        "success_ece": None,
+        "selective": selective,
+        "conformal_sets": [dict(r) for r in (conformal_sets or [])],
+        "ablation": [],
+        "per_task": {},
+        "counts": {
+            **_calib_counts(calib, fit_part, ltt_part, held),
+            "test_episodes": 0,
+        },
+        "model": {"file": MODEL_FILE, "features": list(model.features), **model.info},
+        "ltt_episodes": sorted(
+            [e["task"], e["seed"]] for e, h in zip(calib.episodes, ltt_part) if h
+        ),
+        "settings": st,
+        "inputs": {
+            "calib": {"folder": str(calib.folder), **_provenance(calib)},
+            "test": None,
+            "conformal": dict(conformal_inputs or {}),
+        },
+    }
+    (out / REPORT_FILE).write_text(json.dumps(doc, indent=1, allow_nan=False))
+    lines = [
+        f"# Failure prediction: {st['strategy']} (calibration only: no test rollouts yet)",
+        "",
+        f"Success predictor fitted on {doc['counts']['calib_fit_episodes']} calib episodes "
+        f"(features {', '.join(st['features'])}); Learn-then-Test thresholds (delta = "
+        f"{st['delta']:g}, {st['selective_risk']} risk) on {doc['counts']['calib_ltt_episodes']} "
+        + (
+            "of the same (in-sample: no valid certificate)."
+            if held.sum() == 0
+            else "held-out ones."
+        ),
+        "",
+        "| epsilon | threshold | certified | calib accepted |",
+        "|---:|---:|---|---:|",
+    ]
+    for r in selective:
+        lines.append(
+            f"| {r['epsilon']:g} | {_f(r['threshold'], 4)} | {'yes' if r['valid'] else 'no'} | "
+            f"{_f(r['calib_accepted_share'])} |"
+        )
+    (out / TABLES_FILE).write_text("\n".join(lines) + "\n")
     return doc
 
 
@@ -912,7 +1031,8 @@ def failure(cfg: FailureConfig) -> dict[str, Any]:
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
     load_rollouts(cfg.calib, "calib", cfg.strategy)
-    load_rollouts(cfg.test, "test", cfg.strategy)
+    if cfg.test is not None:
+        load_rollouts(cfg.test, "test", cfg.strategy)
     rows, inputs = [], {}
     c = cfg.conformal
     if c.checkpoint:

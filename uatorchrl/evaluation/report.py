@@ -4,7 +4,10 @@
 into ``results.json``, ``results.csv``, ``results.md`` (success ± SE and a Wilson 95 % score
 interval per task and strategy, the equal-weight average over tasks ± its SE, each strategy minus
 greedy with a stratified paired-bootstrap 95 % CI and McNemar's exact p) and ``figure2.png``
-under ``out``.
+under ``out``. A ``<strategy>+abstain`` run adds ``"abstention"`` (:func:`abstention_summary`):
+how often it asked for help, its success among the episodes it completed, and, paired with
+``<strategy>``'s episodes on the same seeds, the failures it avoided against the successes it gave
+up (counted: an episode it accepts is ``<strategy>``'s episode).
 
 Examples:
     >>> import tempfile
@@ -42,7 +45,9 @@ from uatorchrl.evaluation.stats import (
 from uatorchrl.evaluation.store import current_rows
 from uatorchrl.machine import cpu_model, machine_summary
 
-__all__ = ["markdown_table", "summarise", "video_links"]
+__all__ = ["abstention_summary", "markdown_table", "summarise", "video_links"]
+
+_ABSTAIN = "+abstain"  # uatorchrl.policy.ABSTAIN (the report does not import the policy)
 
 
 def summarise(run: dict[str, Any], rows: list[dict[str, Any]], out: Path) -> dict[str, Any]:
@@ -106,6 +111,7 @@ def summarise(run: dict[str, Any], rows: list[dict[str, Any]], out: Path) -> dic
                 "mcnemar": pooled,
                 "per_task": per_task,
             }
+    abstention = abstention_summary(run, by)
     result = {
         "config": dict(run),
         "machine": machine_info(),
@@ -113,6 +119,8 @@ def summarise(run: dict[str, Any], rows: list[dict[str, Any]], out: Path) -> dic
         "average": average,
         "comparisons": comparisons,
     }
+    if abstention:
+        result["abstention"] = abstention
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(result, indent=1, default=str))
     with open(out / "results.csv", "w", newline="") as f:
@@ -164,7 +172,9 @@ def summarise(run: dict[str, Any], rows: list[dict[str, Any]], out: Path) -> dic
                 ]
             )
     (out / "results.md").write_text(
-        markdown_table(run, table, average, comparisons) + video_links(out)
+        markdown_table(run, table, average, comparisons)
+        + abstention_markdown(abstention)
+        + video_links(out)
     )
     plot_table = {
         t: {s: (table[t][s]["success"], table[t][s]["se"]) for s in run["strategies"]}
@@ -181,6 +191,115 @@ def summarise(run: dict[str, Any], rows: list[dict[str, Any]], out: Path) -> dic
         footnote=f"{n}+ episodes per task and strategy, paired seeds; {machine_info()['summary']}",
     )
     return result
+
+
+def abstention_summary(
+    run: dict[str, Any], by: dict[tuple[str, str], dict[int, dict[str, Any]]]
+) -> dict[str, Any]:
+    """Per ``+abstain`` strategy, per task and pooled: what asking for help bought.
+
+    Args:
+        run: the run settings (``"tasks"``, ``"strategies"``).
+        by: ``(task, strategy) -> {seed: episode row}``.
+
+    Returns:
+        ``{strategy: {"base", "per_task": {task: counts}, "overall": counts}}`` with counts
+        ``{"episodes", "asked", "help_rate", "completed", "completed_successes",
+        "success_completed", "success_completed_ci95", "failure_rate_accepted", "pairs",
+        "failures_avoided", "successes_given_up", "accepted_mismatch"}``. The pairs are the seeds
+        the base strategy also ran: ``failures_avoided`` = asked where the base failed,
+        ``successes_given_up`` = asked where it succeeded, ``accepted_mismatch`` = accepted
+        episodes whose outcome differs from the base's (0 unless an episode is not a function
+        of its seed and actions). A strategy with no episode yet is left out.
+
+    Examples:
+        >>> row = lambda seed, ok, asked=False: {"seed": seed, "success": ok, **(
+        ...     {"asked_for_help": True} if asked else {})}
+        >>> by = {("T", "greedy"): {1: row(1, False), 2: row(2, True), 3: row(3, True)},
+        ...       ("T", "greedy+abstain"): {1: row(1, False, True), 2: row(2, False, True),
+        ...                                 3: row(3, True)}}
+        >>> o = abstention_summary({"tasks": ["T"], "strategies": ["greedy", "greedy+abstain"]},
+        ...                        by)["greedy+abstain"]["overall"]
+        >>> o["asked"], o["success_completed"], o["failures_avoided"], o["successes_given_up"]
+        (2, 1.0, 1, 1)
+    """
+    out: dict[str, Any] = {}
+    for s in run["strategies"]:
+        if not s.endswith(_ABSTAIN):
+            continue
+        base = s[: -len(_ABSTAIN)]
+        per_task, pooled = {}, []
+        for task in run["tasks"]:
+            eps = by.get((task, s), {})
+            if not eps:
+                continue
+            ref = by.get((task, base), {}) if base in run["strategies"] else {}
+            per_task[task] = _abstention_counts(eps, ref)
+            pooled.append((eps, ref))
+        if not per_task:
+            continue
+        merged_eps = {(i, x): r for i, (e, _) in enumerate(pooled) for x, r in e.items()}
+        merged_ref = {(i, x): r for i, (_, f) in enumerate(pooled) for x, r in f.items()}
+        out[s] = {
+            "base": base,
+            "per_task": per_task,
+            "overall": _abstention_counts(merged_eps, merged_ref),
+        }
+    return out
+
+
+def _abstention_counts(eps: dict[Any, dict[str, Any]], ref: dict[Any, dict[str, Any]]):
+    asked = {k for k, r in eps.items() if r.get("asked_for_help")}
+    done = [k for k in eps if k not in asked]
+    wins = sum(int(eps[k]["success"]) for k in done)
+    pairs = [k for k in eps if k in ref]
+    lo, hi = wilson_interval(wins, len(done)) if done else (None, None)
+    return {
+        "episodes": len(eps),
+        "asked": len(asked),
+        "help_rate": len(asked) / len(eps),
+        "completed": len(done),
+        "completed_successes": wins,
+        "success_completed": wins / len(done) if done else None,
+        "success_completed_ci95": None if lo is None else [lo, hi],
+        "failure_rate_accepted": 1 - wins / len(done) if done else None,
+        "pairs": len(pairs),
+        "failures_avoided": sum(1 for k in pairs if k in asked and not ref[k]["success"]),
+        "successes_given_up": sum(1 for k in pairs if k in asked and ref[k]["success"]),
+        "accepted_mismatch": sum(
+            1
+            for k in pairs
+            if k not in asked and bool(eps[k]["success"]) != bool(ref[k]["success"])
+        ),
+    }
+
+
+def abstention_markdown(abstention: dict[str, Any]) -> str:
+    """The abstention table of ``results.md`` (empty without a ``+abstain`` strategy)."""
+    if not abstention:
+        return ""
+    lines = [
+        "",
+        "| strategy | task | episodes | asked for help | success when completed | "
+        "failures avoided | successes given up |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for s, a in abstention.items():
+        for task, c in [*a["per_task"].items(), ("**all**", a["overall"])]:
+            ok = c["success_completed"]
+            ci = c["success_completed_ci95"]
+            cell = "-" if ok is None else f"{100 * ok:.1f} [{100 * ci[0]:.1f}, {100 * ci[1]:.1f}]"
+            lines.append(
+                f"| {s} | {task} | {c['episodes']} | {c['asked']} ({100 * c['help_rate']:.0f} %) "
+                f"| {cell} | {c['failures_avoided']} | {c['successes_given_up']} |"
+            )
+        lines.append("")
+        lines.append(
+            f"{s}: success % [Wilson 95 %] among the episodes it completed; failures avoided and "
+            f"successes given up count the seeds where it asked for help against {a['base']}'s "
+            "episode on the same seed."
+        )
+    return "\n".join(lines) + "\n"
 
 
 def markdown_table(run, table, average, comparisons) -> str:

@@ -59,7 +59,7 @@ from torchrl.collectors.weight_update import WeightUpdaterBase
 
 from uatorchrl.envs.keyframe_env import make_keyframe_env
 from uatorchrl.errors import ConfigError, UatorchrlError
-from uatorchrl.lockstep import LOCKSTEP_KEY, agrees
+from uatorchrl.lockstep import HELP_KEY, LOCKSTEP_KEY, agrees
 
 __all__ = ["BACKENDS", "EpisodeFolder", "EvaluationError", "FrozenPolicy", "run_episodes"]
 
@@ -91,6 +91,8 @@ def _keyframe_rows(rows: TensorDictBase, prefix: tuple[str, ...] = ()) -> list[d
         "neighbourhood_score": rows.get(prefix + ("neighbourhood_score",)).reshape(n).tolist(),
         "planning_failed": [bool(x) for x in rows["next", "planning_failed"].reshape(n).tolist()],
     }
+    if prefix + ("risk",) in rows.keys(include_nested=True):  # a help request's P(failure)
+        cols["risk"] = rows.get(prefix + ("risk",)).reshape(n).float().tolist()
     sig = rows.get(prefix + ("signals",))
     for key in sig.keys(include_nested=True, leaves_only=True):
         name = "/".join((key,) if isinstance(key, str) else key)
@@ -171,6 +173,11 @@ class EpisodeFolder:
             success = rows["next", "success"].reshape(-1).tolist()
             truncated = rows["next", "truncated"].reshape(-1).tolist()
             failed = rows["next", "planning_failed"].reshape(-1).tolist()
+            asked = (
+                rows.get(HELP_KEY).reshape(len(seeds), -1).any(-1).tolist()
+                if HELP_KEY in keys
+                else [False] * len(seeds)
+            )
             if has_changed:
                 a = rows.get(_CHANGED_KEYS[0]).reshape(len(seeds), -1)
                 b = rows.get(_CHANGED_KEYS[1]).reshape(len(seeds), -1)
@@ -216,15 +223,17 @@ class EpisodeFolder:
                     if s in self.wanted and s not in self.done:
                         self.done.add(s)
                         now = time.perf_counter()
-                        finished.append(
-                            {
-                                "seed": s,
-                                "success": bool(success[i]),
-                                "truncated": bool(truncated[i]) and not bool(success[i]),
-                                **ep,
-                                "elapsed_seconds": round(now - self._t0, 2),
-                            }
-                        )
+                        res = {
+                            "seed": s,
+                            "success": bool(success[i]),
+                            "truncated": bool(truncated[i]) and not bool(success[i]),
+                            **ep,
+                        }
+                        if asked[i]:  # handed over at its last frame, nothing executed there
+                            res["asked_for_help"] = True
+                            res["help_keyframe"] = ep["keyframes"] - 1
+                        res["elapsed_seconds"] = round(now - self._t0, 2)
+                        finished.append(res)
         return finished
 
 
@@ -438,6 +447,9 @@ def run_episodes(
         executed action, reached TCP pose and rendered cloud (equal digests: bit-identical
         episodes). A :class:`~uatorchrl.lockstep.LockstepPolicy` adds ``"lockstep"``: per other
         strategy, ``{"agreed": chose the lead's action at every keyframe, "keyframe_log"}``.
+        An episode the policy handed over (``"asked_for_help"``,
+        :class:`~uatorchrl.modules.help_request.HelpRequest`) adds ``"asked_for_help": True``
+        and ``"help_keyframe"`` (the keyframe it asked at: its last frame, nothing executed).
 
     Raises:
         ValueError: repeated seeds or ``workers < 1``; :class:`~uatorchrl.errors.ConfigError`

@@ -69,6 +69,13 @@ FINGERPRINT_KEYS: dict[str, tuple[str, ...]] = {
     ),
 }
 FINGERPRINT_KEYS["ua-calibrated"] = FINGERPRINT_KEYS["ua-uncalibrated"] + ("temperatures_sha256",)
+for _base in ("greedy", "ua-uncalibrated", "ua-calibrated"):
+    # the help request: the success model, its threshold and rule, and the temperatures of the
+    # calibrated signals it may read
+    FINGERPRINT_KEYS[_base + "+abstain"] = FINGERPRINT_KEYS[_base] + (
+        "abstain",
+        "signal_temperatures_sha256",
+    )
 """What an episode of each strategy depends on: a resumed run reuses an episode only if these
 match."""
 
@@ -87,6 +94,8 @@ OPTIONAL_FINGERPRINT_KEYS: dict[str, tuple[str, ...]] = {
     "ua-uncalibrated": ("selector_extra", "variation"),
     "ua-calibrated": ("selector_extra", "variation"),
 }
+for _base in ("greedy", "ua-uncalibrated", "ua-calibrated"):
+    OPTIONAL_FINGERPRINT_KEYS[_base + "+abstain"] = OPTIONAL_FINGERPRINT_KEYS[_base]
 """Settings hashed only when set (not ``None``): added after the first results files, so the
 fingerprints of episodes that did not use them stay what they were."""
 

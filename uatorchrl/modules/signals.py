@@ -13,7 +13,14 @@ logged episodes instead of new ones. It runs after the selector and writes, per 
   rotation head: the product over its three euler axes, which are independent categoricals);
 * the same three from ``("scaled_logits", ...)`` under ``("signals", "calibrated", ...)``, when
   a :class:`~uatorchrl.modules.temperature.TemperatureScaler` ran (``NaN`` otherwise), so a
-  greedy episode logs the calibrated view too when a scaler is given.
+  greedy episode logs the calibrated view too when a scaler is given;
+* with distractors in the scene (the keyframe env then labels its cloud's points,
+  ``("observation", "point_cloud", "label")``: 1 task object, 2 distractor), for the argmax and
+  the chosen voxel: the distance in cm from the voxel's centre to the nearest distractor point
+  and to the nearest task-object point (``NaN`` if the cloud shows none), and
+  ``..._on_distractor`` (1.0 or 0.0): the voxel is within one voxel diagonal of a distractor
+  point and nearer to a distractor than to any task object -- ``("signals", "argmax_on_distractor")``
+  says how often the pre-trained argmax locked onto the wrong object.
 
 Probabilities are :func:`~uatorchrl.modules.selector.probabilities` (float32 softmax, as the
 selector sees them); entropy is ``-sum p log p`` from ``log_softmax`` in float32.
@@ -45,9 +52,57 @@ from tensordict.utils import NestedKey
 from uatorchrl.heads import HEADS, LOGITS_KEY, SCALED_LOGITS_KEY
 from uatorchrl.modules.selector import probabilities
 
-__all__ = ["SIGNALS_KEY", "UncertaintySignals"]
+__all__ = ["LABEL_KEY", "SIGNALS_KEY", "UncertaintySignals", "distractor_signals"]
 
 SIGNALS_KEY = "signals"
+LABEL_KEY = ("observation", "point_cloud", "label")
+"""Per-point labels of a cloud with distractors (the keyframe env's ``LABEL_TASK`` = 1,
+``LABEL_DISTRACTOR`` = 2)."""
+_TASK, _DISTRACTOR = 1, 2
+
+
+def distractor_signals(
+    voxel: torch.Tensor, xyz: torch.Tensor, label: torch.Tensor, bounds: torch.Tensor, grid: int
+) -> dict[str, torch.Tensor]:
+    """Distances (cm) from a voxel's centre to the nearest distractor and task-object point.
+
+    Args:
+        voxel: ``[*B, 3]`` voxel indices; xyz: ``[*B, N, 3]`` points (m); label: ``[*B, N]``;
+        bounds: ``[*B, 6]`` scene bounds (m); grid: voxels per axis.
+
+    Returns:
+        ``{"distractor_cm", "task_cm", "on_distractor"}``, each ``[*B]`` float32 (``NaN``:
+        no such point in the cloud; ``on_distractor`` 1.0 when the distractor is within one
+        voxel diagonal and nearer than every task object).
+
+    Examples:
+        >>> xyz = torch.tensor([[[0.05, 0.05, 0.05], [0.35, 0.35, 0.05]]])
+        >>> label = torch.tensor([[2, 1]], dtype=torch.uint8)
+        >>> out = distractor_signals(torch.tensor([[0, 0, 0]]), xyz, label,
+        ...                          torch.tensor([[0.0, 0, 0, 0.4, 0.4, 0.4]]), grid=4)
+        >>> round(float(out["distractor_cm"]), 2), float(out["on_distractor"])  # centre 5 cm
+        (0.0, 1.0)
+    """
+    bounds = bounds.double()
+    lo, hi = bounds[..., :3], bounds[..., 3:]
+    size = (hi - lo) / grid
+    centre = lo + (voxel.double() + 0.5) * size
+    dist = (xyz.double() - centre.unsqueeze(-2)).norm(dim=-1) * 100.0
+    nan = torch.tensor(float("nan"), dtype=torch.float64)
+
+    def nearest(which: int) -> torch.Tensor:
+        d = torch.where(label == which, dist, torch.tensor(float("inf"), dtype=torch.float64))
+        d = d.amin(-1)
+        return torch.where(torch.isinf(d), nan, d)
+
+    d_dis, d_task = nearest(_DISTRACTOR), nearest(_TASK)
+    reach = 100.0 * size.norm(dim=-1)  # one voxel diagonal, cm
+    on = (d_dis <= reach) & ~(d_task <= d_dis)  # a NaN task distance: no task object seen
+    return {
+        "distractor_cm": d_dis.float(),
+        "task_cm": d_task.float(),
+        "on_distractor": on.float(),
+    }
 
 
 def _translation_stats(logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -139,4 +194,11 @@ class UncertaintySignals(TensorDictModuleBase):
             tensordict.set((SIGNALS_KEY, *out, "entropy"), entropy)
             for h in self.heads:
                 tensordict.set((SIGNALS_KEY, *out, "confidence", h), conf[h])
+        label = tensordict.get(LABEL_KEY, None)  # only a cloud with distractors has labels
+        if label is not None:
+            xyz = tensordict.get(("observation", "point_cloud", "xyz"))
+            for name, voxel in (("argmax", greedy), ("chosen", chosen)):
+                sig = distractor_signals(voxel, xyz, label, bounds, int(raw_t.shape[-1]))
+                for k, v in sig.items():
+                    tensordict.set((SIGNALS_KEY, f"{name}_{k}"), v)
         return tensordict
