@@ -42,6 +42,7 @@ from uatorchrl.config import (
     FailureConfig,
     FaithfulnessConfig,
     ImportTrajectoriesConfig,
+    StudyConfig,
     SweepConfig,
     TrainConfig,
     config_help,
@@ -192,6 +193,21 @@ def run_failure(cfg: FailureConfig) -> None:
     print(Path(cfg.out, TABLES_FILE).read_text())
 
 
+def run_study(cfg: StudyConfig) -> None:
+    """study.json and the gain-per-task figure from evaluation folders; print the comparisons."""
+    from uatorchrl.evaluation.study_report import study
+
+    doc = study(cfg)
+    for c in doc["comparisons"]:
+        holm = "" if c["p_holm"] is None else f", Holm p = {c['p_holm']:.3g}"
+        print(
+            f"{c['a']} - {c['b']} ({c['role']}): {c['diff_points']:+.1f} points, 95 % CI "
+            f"[{c['ci95'][0]:+.1f}, {c['ci95'][1]:+.1f}], {c['pairs']} pairs, McNemar p = "
+            f"{c['p_mcnemar']:.3g}{holm}"
+        )
+    print(f"wrote {cfg.out}")
+
+
 @dataclasses.dataclass(frozen=True)
 class Command:
     """A subcommand: its config schema, what it runs and a one-line description."""
@@ -219,6 +235,7 @@ COMMANDS: dict[str, Command] = {
     "failure": Command(
         FailureConfig, run_failure, "failure prediction, selective deployment, conformal sets"
     ),
+    "study": Command(StudyConfig, run_study, "study.json: paired comparisons of evaluation runs"),
 }
 """The subcommands, by name (each has ``recipes/<name>.py`` and ``recipes/configs/<name>.yaml``)."""
 

@@ -51,6 +51,7 @@ __all__ = [
     "ImportTrajectoriesConfig",
     "ModelConfig",
     "SelectorConfig",
+    "StudyConfig",
     "SweepConfig",
     "TrainConfig",
     "VariationConfig",
@@ -357,6 +358,32 @@ class EvaluateConfig:
     bootstrap: int = _help("paired-bootstrap resamples for the CI", 10000)
     logger: str | None = _help("also log the success table to csv/tensorboard/wandb/mlflow", None)
     progress: bool = _help("progress bar", True)
+
+
+@dataclass
+class StudyConfig:
+    """``uatorchrl study``: study.json (paired comparisons, Holm) from evaluation folders."""
+
+    arms: list[str] = _help(
+        'arms "name=<evaluate folder>[:<strategy>]" (strategy defaults to the name)',
+        factory=lambda: [
+            "greedy=outputs/study",
+            "ua-calibrated=outputs/study",
+            "ua-uncalibrated=outputs/study",
+        ],
+    )
+    primary: list[str] = _help(
+        'the primary comparison(s), "a vs b"', factory=lambda: ["ua-calibrated vs greedy"]
+    )
+    secondary: list[str] = _help(
+        'secondary comparisons "a vs b" (Holm-corrected together)',
+        factory=lambda: ["ua-uncalibrated vs greedy", "ua-calibrated vs ua-uncalibrated"],
+    )
+    tasks: list[str] | None = _help("null: every task an arm ran", None)
+    temperatures: str | None = _help("temperatures.json for the gain-vs-log-T panel", None)
+    bootstrap: int = _help("paired-bootstrap resamples", 10000)
+    seed: int = _help("bootstrap seed", 0)
+    out: str = _help("where study.json goes (the figure beside it)", "docs/results/study.json")
 
 
 @dataclass

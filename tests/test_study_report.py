@@ -1,0 +1,195 @@
+"""study.json and variations.json from real evaluation folders (run.json + episodes.jsonl as
+``uatorchrl evaluate`` writes them) against hand computations: Holm by its definition, McNemar
+by scipy's binomial test on the counted discordant pairs, the paired difference by hand."""
+
+from __future__ import annotations
+
+import itertools
+import json
+
+import numpy as np
+import pytest
+from scipy.stats import binomtest
+
+from uatorchrl.cli import main
+from uatorchrl.errors import ConfigError
+from uatorchrl.evaluation.store import EPISODES_FILE, EpisodeLog, fingerprint, write_run_file
+from uatorchrl.evaluation.study_report import (
+    holm,
+    parse_arm,
+    parse_comparison,
+    study_document,
+    variations_document,
+)
+
+TASKS = ["PickCube-v1", "PushCube-v1", "StackCube-v1"]
+SEEDS = list(range(2_000_000, 2_000_040))
+
+
+def _run(strategies, sha="ab" * 32, split="test", seeds=SEEDS):
+    return {
+        "checkpoint_sha256": sha, "temperatures_sha256": "cd" * 32,
+        "signal_temperatures_sha256": "cd" * 32, "split": split, "max_keyframes": 10,
+        "cameras": "default", "tau": 5.0, "distance": "euclidean", "selection": "exact",
+        "search_size": None, "selector_extra": None, "tasks": TASKS, "strategies": strategies,
+        "seeds": list(seeds),
+    }  # fmt: skip
+
+
+def _folder(path, outcomes, **kw):
+    """outcomes: strategy -> task -> seed -> success."""
+    run = _run(list(outcomes), **kw)
+    write_run_file(path, run)
+    log = EpisodeLog(path / EPISODES_FILE)
+    for s, per_task in outcomes.items():
+        for task, seeds in per_task.items():
+            for seed, ok in seeds.items():
+                log.write({"strategy": s, "fingerprint": fingerprint(run, s), "task": task,
+                           "seed": seed, "success": bool(ok), "keyframes": 3,
+                           "planning_failures": 0})  # fmt: skip
+    log.close()
+    return path
+
+
+def _draw(p, seed):
+    rng = np.random.default_rng(seed)
+    return {t: {s: bool(rng.random() < p[i]) for s in SEEDS} for i, t in enumerate(TASKS)}
+
+
+@pytest.fixture(scope="module")
+def folders(tmp_path_factory):
+    root = tmp_path_factory.mktemp("study")
+    greedy = _draw([0.5, 0.7, 0.3], 1)
+    cal = _draw([0.6, 0.7, 0.4], 2)
+    uncal = _draw([0.55, 0.65, 0.35], 3)
+    _folder(root / "main", {"greedy": greedy, "ua-calibrated": cal, "ua-uncalibrated": uncal})
+    released = {
+        t: dict(itertools.islice(v.items(), 25)) for t, v in _draw([0.4, 0.6, 0.3], 4).items()
+    }
+    _folder(root / "released", {"ua-calibrated": released})
+    return root, {"greedy": greedy, "ua-calibrated": cal, "ua-uncalibrated": uncal,
+                  "released": released}  # fmt: skip
+
+
+def test_holm_by_its_definition():
+    rng = np.random.default_rng(0)
+    for m in (1, 2, 3, 5):
+        p = rng.random(m) ** 2
+        want = np.empty(m)
+        order = np.argsort(p)
+        running = 0.0
+        for rank, i in enumerate(order):  # step down: (m - rank) p_(rank), never below earlier
+            running = max(running, min(1.0, (m - rank) * p[i]))
+            want[i] = running
+        assert holm(p.tolist()) == pytest.approx(want.tolist(), abs=1e-12)
+    assert holm([0.01, 0.01]) == [0.02, 0.02]  # ties
+    assert holm([0.9, 0.8]) == [1.0, 1.0]  # capped
+
+
+def test_study_document_against_hand_counts(folders):
+    root, out = folders
+    arms = {
+        "greedy": (root / "main", "greedy"),
+        "ua-calibrated": (root / "main", "ua-calibrated"),
+        "ua-uncalibrated": (root / "main", "ua-uncalibrated"),
+        "released": (root / "released", "ua-calibrated"),
+    }
+    doc = study_document(
+        arms,
+        secondary=[("ua-uncalibrated", "greedy"), ("released", "greedy"),
+                   ("ua-calibrated", "ua-uncalibrated")],
+        n_boot=2000,
+    )  # fmt: skip
+    assert doc["checkpoint_sha256"] == "ab" * 32
+    assert doc["seeds"] == {"split": "test", "first": SEEDS[0], "count": len(SEEDS)}
+    for t in TASKS:
+        for name in arms:
+            row = doc["tasks"][t][name]
+            assert row["episodes"] == len(out[name][t])
+            assert row["successes"] == sum(out[name][t].values())
+    comps = {(c["a"], c["b"]): c for c in doc["comparisons"]}
+    for (a, b), c in comps.items():
+        # by hand: pairs on the shared seeds, equal-weight mean of per-task differences
+        diffs, a_only, b_only, pairs = [], 0, 0, 0
+        for t in TASKS:
+            seeds = sorted(set(out[a][t]) & set(out[b][t]))
+            x = np.array([out[a][t][s] for s in seeds], dtype=float)
+            y = np.array([out[b][t][s] for s in seeds], dtype=float)
+            diffs.append(100 * (x.mean() - y.mean()))
+            a_only += int(((x == 1) & (y == 0)).sum())
+            b_only += int(((x == 0) & (y == 1)).sum())
+            pairs += len(seeds)
+            pt = c["per_task"][t]
+            assert pt["diff_points"] == pytest.approx(diffs[-1])
+            assert pt["ci95"][0] <= pt["diff_points"] <= pt["ci95"][1]
+        assert c["pairs"] == pairs and (c["a_only"], c["b_only"]) == (a_only, b_only)
+        assert c["diff_points"] == pytest.approx(np.mean(diffs))
+        want_p = binomtest(a_only, a_only + b_only, 0.5).pvalue if a_only + b_only else 1.0
+        assert c["p_mcnemar"] == pytest.approx(want_p)
+        assert c["ci95"][0] < c["diff_points"] < c["ci95"][1]
+    assert comps["released", "greedy"]["pairs"] == 3 * 25  # only the seeds both ran
+    assert comps["ua-calibrated", "greedy"]["role"] == "primary"
+    assert comps["ua-calibrated", "greedy"]["p_holm"] is None  # not in the family
+    family = [c for c in doc["comparisons"] if c["role"] == "secondary"]
+    assert [c["p_holm"] for c in family] == holm([c["p_mcnemar"] for c in family])
+
+
+def test_study_errors(folders, tmp_path):
+    root, _ = folders
+    with pytest.raises(ConfigError, match="not 'name=<evaluate folder>"):
+        parse_arm("greedy")
+    assert parse_arm("greedy=outputs/x") == ("greedy", "outputs/x", "greedy")
+    with pytest.raises(ConfigError, match="not 'a vs b'"):
+        parse_comparison("ua-calibrated - greedy")
+    with pytest.raises(ConfigError, match="holds no run.json"):
+        study_document({"greedy": (tmp_path, "greedy")})
+    with pytest.raises(ConfigError, match="not 'ua-uncalibrated'"):
+        study_document({"ua-uncalibrated": (root / "released", "ua-uncalibrated")})
+    with pytest.raises(ConfigError, match="name arms \\['nobody'\\]"):
+        study_document(
+            {"greedy": (root / "main", "greedy")}, primary=[("nobody", "greedy")], n_boot=10
+        )
+    other = _folder(tmp_path / "other", {"greedy": _draw([0.5] * 3, 9)}, sha="ff" * 32)
+    with pytest.raises(ConfigError, match="differ in checkpoint_sha256"):
+        study_document(
+            {"greedy": (other, "greedy"), "ua-calibrated": (root / "main", "ua-calibrated")},
+            n_boot=10,
+        )
+
+
+def test_the_study_command_writes_json_and_figure(folders, tmp_path, capsys):
+    root, _ = folders
+    out = tmp_path / "results" / "study.json"
+    args = [
+        "study", f"arms=[greedy={root / 'main'},ua-calibrated={root / 'main'}]", "secondary=[]",
+        f"out={out}", "bootstrap=500", "temperatures=null",
+    ]  # fmt: skip
+    assert main(args) == 0
+    doc = json.loads(out.read_text())
+    assert [(c["a"], c["b"]) for c in doc["comparisons"]] == [("ua-calibrated", "greedy")]
+    assert (out.parent / "gain_per_task.png").stat().st_size > 10_000
+    assert "ua-calibrated - greedy (primary)" in capsys.readouterr().out
+    assert main(["study", "arms=[greedy]", f"out={out}"]) == 2  # a clear error, no traceback
+
+
+def test_variations_document(folders, tmp_path):
+    root, out = folders
+    shifted = _folder(tmp_path / "cam", {"greedy": _draw([0.2] * 3, 5),
+                                         "ua-calibrated": _draw([0.3] * 3, 6)})  # fmt: skip
+    doc = variations_document(
+        [
+            {"name": "nominal", "magnitude": 0.0,
+             "arms": {s: (root / "main", s) for s in ("greedy", "ua-calibrated")}},
+            {"name": "camera_shift", "magnitude": 1.0,
+             "arms": {s: (shifted, s) for s in ("greedy", "ua-calibrated")}},
+        ],
+        n_boot=200,
+    )  # fmt: skip
+    names = [(v["name"], v["magnitude"]) for v in doc["variations"]]
+    assert names == [("nominal", 0.0), ("camera_shift", 1.0)]
+    nominal = doc["variations"][0]
+    assert nominal["tasks"]["PickCube-v1"]["greedy"] == {
+        "episodes": len(SEEDS), "successes": sum(out["greedy"]["PickCube-v1"].values())}  # fmt: skip
+    (c,) = nominal["comparisons"]
+    assert {"a", "b", "pairs", "diff_points", "ci95", "p_mcnemar"} <= set(c)
+    assert "p_holm" not in c and c["pairs"] == 3 * len(SEEDS)

@@ -1,0 +1,396 @@
+"""The study's machine-readable results: ``study.json`` and ``variations.json`` from evaluation folders.
+
+An *arm* is one strategy's episodes in one ``uatorchrl evaluate`` folder
+(``"<name>=<folder>[:<strategy>]"``; the strategy defaults to the name), so arms of different
+runs (the authors' released selector setting is a run of its own) are compared on the seeds
+they share. :func:`study_document` pairs the arms per ``(task, seed)`` and computes, per
+comparison ``a vs b``: the equal-weight mean over tasks of the per-task paired success
+difference (points) with a stratified paired-bootstrap 95 % interval
+(:func:`~uatorchrl.evaluation.stats.paired_bootstrap`), McNemar's exact p on the pooled
+discordant pairs, and for the secondary comparisons Holm's step-down adjusted p
+(:func:`holm`; the primary comparison is not in the family). Per task it keeps the paired
+difference, its bootstrap interval and McNemar's p. :func:`variations_document` does the same
+per deployment variation and magnitude.
+
+``study.json``::
+
+    {"checkpoint_sha256", "seeds": {"split", "first", "count"},
+     "tasks": {task: {arm: {"episodes", "successes"}}},
+     "comparisons": [{"a", "b", "role", "pairs", "diff_points", "ci95", "p_mcnemar", "p_holm",
+                      "a_only", "b_only", "per_task": {task: {...}}}]}
+
+Examples:
+    >>> holm([0.01, 0.04, 0.03])  # sorted 0.01 x 3, 0.03 x 2, 0.04 x 1, made monotone
+    [0.03, 0.06, 0.06]
+    >>> parse_arm("released=outputs/released:ua-calibrated")
+    ('released', 'outputs/released', 'ua-calibrated')
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from uatorchrl.errors import ConfigError
+from uatorchrl.evaluation.stats import mcnemar_exact, paired_bootstrap, wilson_interval
+from uatorchrl.evaluation.store import RUN_FILE, current_rows, read_episodes
+
+__all__ = [
+    "compare_arms",
+    "holm",
+    "load_arm",
+    "parse_arm",
+    "parse_comparison",
+    "plot_gain_per_task",
+    "study_document",
+    "variations_document",
+]
+
+Arm = dict[tuple[str, int], dict[str, Any]]
+"""``(task, seed) -> episode row`` of one strategy in one evaluation folder."""
+
+
+def holm(pvalues: Sequence[float]) -> list[float]:
+    """Holm's step-down adjusted p-values (family-wise error), in the input order.
+
+    The ``i``-th smallest p (0-based) is multiplied by ``m - i``, the sequence is made
+    non-decreasing and capped at 1.
+
+    Examples:
+        >>> holm([0.2])
+        [0.2]
+        >>> holm([])
+        []
+    """
+    p = np.asarray(pvalues, dtype=np.float64)
+    m = p.size
+    if m == 0:
+        return []
+    order = np.argsort(p, kind="stable")
+    adj = np.minimum(1.0, np.maximum.accumulate(p[order] * (m - np.arange(m))))
+    out = np.empty(m)
+    out[order] = adj
+    return [float(round(x, 15)) for x in out]
+
+
+def parse_arm(spec: str) -> tuple[str, str, str]:
+    """``"name=folder[:strategy]"`` -> ``(name, folder, strategy)``.
+
+    Raises:
+        ConfigError: no ``=`` or an empty part.
+    """
+    name, sep, rest = spec.partition("=")
+    folder, colon, strategy = rest.rpartition(":") if ":" in rest else (rest, "", name)
+    if not sep or not name or not folder or (colon and not strategy):
+        raise ConfigError(
+            f"arm {spec!r} is not 'name=<evaluate folder>[:<strategy>]', e.g. "
+            "'greedy=outputs/study' or 'released=outputs/released:ua-calibrated'"
+        )
+    return name, folder, strategy
+
+
+def parse_comparison(spec: str) -> tuple[str, str]:
+    """``"a vs b"`` -> ``(a, b)`` (a difference ``a - b``).
+
+    Raises:
+        ConfigError: not of that form.
+    """
+    parts = [x.strip() for x in spec.split(" vs ")]
+    if len(parts) != 2 or not all(parts):
+        raise ConfigError(f"comparison {spec!r} is not 'a vs b', e.g. 'ua-calibrated vs greedy'")
+    return parts[0], parts[1]
+
+
+def load_arm(folder: str | os.PathLike, strategy: str) -> tuple[Arm, dict[str, Any]]:
+    """The current episodes of ``strategy`` in an evaluation folder, and the folder's settings.
+
+    Raises:
+        ConfigError: no ``run.json``, or no episode of that strategy.
+    """
+    folder = Path(folder)
+    path = folder / RUN_FILE
+    if not path.is_file():
+        raise ConfigError(f"{folder} holds no {RUN_FILE}: give a `uatorchrl evaluate` out folder")
+    run = json.loads(path.read_text())["config"]
+    if strategy not in run.get("strategies", []):
+        raise ConfigError(
+            f"{folder} ran the strategies {run.get('strategies')}, not {strategy!r}: name the "
+            "arm's strategy after a colon, e.g. 'released=<folder>:ua-calibrated'"
+        )
+    rows = [r for r in current_rows(run, read_episodes(folder)) if r["strategy"] == strategy]
+    if not rows:
+        raise ConfigError(f"{folder} holds no finished {strategy!r} episode yet")
+    return {(r["task"], int(r["seed"])): r for r in rows}, run
+
+
+def compare_arms(
+    a: Arm, b: Arm, tasks: Sequence[str], *, n_boot: int = 10_000, seed: int = 0
+) -> dict[str, Any]:
+    """``a - b`` on their shared ``(task, seed)`` pairs: pooled and per task.
+
+    Returns:
+        ``{"pairs", "diff_points", "ci95", "se_points", "p_mcnemar", "a_only", "b_only",
+        "n_tasks", "per_task": {task: {"pairs", "diff_points", "ci95", "p_mcnemar", "a_only",
+        "b_only"}}}``; ``diff_points`` is the equal-weight mean over the tasks with pairs.
+
+    Raises:
+        ValueError: no shared pair.
+    """
+    xa, xb, per_task = {}, {}, {}
+    for task in tasks:
+        seeds = sorted({s for t, s in a if t == task} & {s for t, s in b if t == task})
+        if not seeds:
+            continue
+        xa[task] = np.array([int(a[task, s]["success"]) for s in seeds])
+        xb[task] = np.array([int(b[task, s]["success"]) for s in seeds])
+        boot = paired_bootstrap({task: xa[task]}, {task: xb[task]}, n_boot=n_boot, seed=seed)
+        mc = mcnemar_exact(xa[task], xb[task])
+        per_task[task] = {
+            "pairs": len(seeds),
+            "diff_points": 100.0 * boot["difference"],
+            "ci95": [100.0 * boot["ci_low"], 100.0 * boot["ci_high"]],
+            "p_mcnemar": mc["p_value"],
+            "a_only": int(mc["a_only"]),
+            "b_only": int(mc["b_only"]),
+        }
+    if not xa:
+        raise ValueError("the two arms share no (task, seed) pair")
+    boot = paired_bootstrap(xa, xb, n_boot=n_boot, seed=seed)
+    mc = mcnemar_exact(np.concatenate(list(xa.values())), np.concatenate(list(xb.values())))
+    return {
+        "pairs": int(boot["n_pairs"]),
+        "diff_points": 100.0 * boot["difference"],
+        "ci95": [100.0 * boot["ci_low"], 100.0 * boot["ci_high"]],
+        "se_points": 100.0 * boot["se"],
+        "p_mcnemar": mc["p_value"],
+        "a_only": int(mc["a_only"]),
+        "b_only": int(mc["b_only"]),
+        "n_tasks": int(boot["n_tasks"]),
+        "per_task": per_task,
+    }
+
+
+def _task_table(arms: Mapping[str, Arm], tasks: Sequence[str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for task in tasks:
+        out[task] = {}
+        for name, arm in arms.items():
+            rows = [r for (t, _), r in arm.items() if t == task]
+            k = sum(int(r["success"]) for r in rows)
+            lo, hi = wilson_interval(k, len(rows)) if rows else (None, None)
+            out[task][name] = {"episodes": len(rows), "successes": k, "wilson95": [lo, hi]}
+    return out
+
+
+def _comparisons(
+    arms: Mapping[str, Arm],
+    tasks: Sequence[str],
+    primary: Sequence[tuple[str, str]],
+    secondary: Sequence[tuple[str, str]],
+    n_boot: int,
+    seed: int,
+) -> list[dict[str, Any]]:
+    unknown = sorted({x for pair in [*primary, *secondary] for x in pair} - set(arms))
+    if unknown:
+        raise ConfigError(f"comparisons name arms {unknown} that are not given; arms: {list(arms)}")
+    out = []
+    for role, pairs in (("primary", primary), ("secondary", secondary)):
+        for a, b in pairs:
+            c = compare_arms(arms[a], arms[b], tasks, n_boot=n_boot, seed=seed)
+            out.append({"a": a, "b": b, "role": role, **c, "p_holm": None})
+    family = [c for c in out if c["role"] == "secondary"]
+    for c, p in zip(family, holm([c["p_mcnemar"] for c in family])):
+        c["p_holm"] = p
+    return out
+
+
+def study_document(
+    arms: Mapping[str, tuple[str | os.PathLike, str]],
+    *,
+    primary: Sequence[tuple[str, str]] = (("ua-calibrated", "greedy"),),
+    secondary: Sequence[tuple[str, str]] = (),
+    tasks: Sequence[str] | None = None,
+    n_boot: int = 10_000,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """``study.json`` from evaluation folders (module docstring).
+
+    Args:
+        arms: ``name -> (folder, strategy)``.
+        primary, secondary: comparisons ``(a, b)`` by arm name (``a - b``); Holm over the
+            secondary ones.
+        tasks: the tasks reported (default: every task some arm ran, in first-seen order).
+        n_boot, seed: the paired bootstrap.
+
+    Raises:
+        ConfigError: a missing folder or strategy, arms of different checkpoints or splits, a
+            comparison of an unknown arm.
+    """
+    loaded, runs = {}, {}
+    for name, (folder, strategy) in arms.items():
+        loaded[name], runs[name] = load_arm(folder, strategy)
+    for key in ("checkpoint_sha256", "split"):
+        values = {n: r.get(key) for n, r in runs.items()}
+        if len(set(values.values())) > 1:
+            raise ConfigError(
+                f"the arms differ in {key}: {values}; a study pairs one policy's seeds"
+            )
+    if tasks is None:
+        tasks = list(dict.fromkeys(t for arm in loaded.values() for t, _ in arm))
+    seeds = sorted({s for arm in loaded.values() for t, s in arm if t in tasks})
+    run = next(iter(runs.values()))
+    return {
+        "checkpoint_sha256": run.get("checkpoint_sha256"),
+        "seeds": {"split": run.get("split"), "first": seeds[0], "count": len(seeds)},
+        "arms": {n: {"folder": str(f), "strategy": s} for n, (f, s) in arms.items()},
+        "tasks": _task_table(loaded, tasks),
+        "comparisons": _comparisons(loaded, tasks, primary, secondary, n_boot, seed),
+        "bootstrap": {"resamples": n_boot, "seed": seed, "stratified_by": "task"},
+    }
+
+
+def variations_document(
+    entries: Sequence[Mapping[str, Any]],
+    *,
+    comparisons: Sequence[tuple[str, str]] = (("ua-calibrated", "greedy"),),
+    tasks: Sequence[str] | None = None,
+    n_boot: int = 10_000,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """``variations.json``: per deployment variation and magnitude, success per task and arm
+    and the paired comparisons (no multiplicity correction: each is a separate condition).
+
+    Args:
+        entries: ``{"name", "magnitude", "arms": {name: (folder, strategy)}}`` each; the name
+            ``"nominal"`` with magnitude 0 for the unvaried env.
+
+    Returns:
+        ``{"variations": [{"name", "magnitude", "tasks": {task: {arm: {"episodes",
+        "successes"}}}, "comparisons": [{"a", "b", "pairs", "diff_points", "ci95",
+        "p_mcnemar"}]}]}``.
+    """
+    out = []
+    for e in entries:
+        loaded = {n: load_arm(f, s)[0] for n, (f, s) in e["arms"].items()}
+        ts = tasks or list(dict.fromkeys(t for arm in loaded.values() for t, _ in arm))
+        table = {
+            t: {n: {k: v for k, v in c.items() if k != "wilson95"} for n, c in row.items()}
+            for t, row in _task_table(loaded, ts).items()
+        }
+        comps = [
+            {k: v for k, v in c.items() if k not in ("role", "p_holm")}
+            for c in _comparisons(loaded, ts, comparisons, (), n_boot, seed)
+        ]
+        out.append(
+            {"name": e["name"], "magnitude": e["magnitude"], "tasks": table, "comparisons": comps}
+        )
+    return {"variations": out}
+
+
+def plot_gain_per_task(
+    doc: Mapping[str, Any],
+    path: str | os.PathLike,
+    *,
+    a: str = "ua-calibrated",
+    b: str = "greedy",
+    temperatures: Mapping[str, float] | None = None,
+    footnote: str = "",
+) -> Path:
+    """The gain ``a - b`` per task (points, bootstrap 95 % bars) against ``b``'s success, and
+    (with ``temperatures``) against log T: one PNG with one or two panels."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    comp = next((c for c in doc["comparisons"] if (c["a"], c["b"]) == (a, b)), None)
+    if comp is None:
+        raise ValueError(f"the document has no comparison {a} vs {b}")
+    tasks = list(comp["per_task"])
+    gain = np.array([comp["per_task"][t]["diff_points"] for t in tasks])
+    ci = np.array([comp["per_task"][t]["ci95"] for t in tasks])
+    err = np.abs(ci.T - gain)
+    base = np.array(
+        [
+            100.0 * doc["tasks"][t][b]["successes"] / max(doc["tasks"][t][b]["episodes"], 1)
+            for t in tasks
+        ]
+    )
+    panels = [("success of " + b + " (%)", base)]
+    if temperatures:
+        panels.append(
+            ("log T (fitted temperature)", np.array([math.log(temperatures[t]) for t in tasks]))
+        )
+    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4.2), squeeze=False)
+    for ax, (label, x) in zip(axes[0], panels):
+        ax.errorbar(x, gain, yerr=err, fmt="o", capsize=3, color="#d62728")
+        for xi, yi, t in zip(x, gain, tasks):
+            ax.annotate(t.replace("-v1", ""), (xi, yi), fontsize=7, xytext=(3, 3),
+                        textcoords="offset points")  # fmt: skip
+        ax.axhline(0.0, color="#7f7f7f", lw=0.8)
+        ax.set_xlabel(label)
+        ax.set_ylabel(f"{a} - {b} (points)")
+    fig.suptitle(f"Gain per task ({comp['pairs']} pairs)", fontsize=10)
+    if footnote:
+        fig.text(0.01, 0.01, footnote, fontsize=6, color="#555555")
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def study(cfg) -> dict[str, Any]:
+    """``uatorchrl study``: write ``cfg.out`` (``study.json``) and ``gain_per_task.png`` beside it.
+
+    Args:
+        cfg: a :class:`~uatorchrl.config.StudyConfig`.
+
+    Raises:
+        ConfigError: a bad arm or comparison, see :func:`study_document`.
+    """
+    arms = {}
+    for spec in cfg.arms:
+        name, folder, strategy = parse_arm(spec)
+        if name in arms:
+            raise ConfigError(f"arm {name!r} is given twice")
+        arms[name] = (folder, strategy)
+    doc = study_document(
+        arms,
+        primary=[parse_comparison(c) for c in cfg.primary],
+        secondary=[parse_comparison(c) for c in cfg.secondary],
+        tasks=cfg.tasks,
+        n_boot=int(cfg.bootstrap),
+        seed=int(cfg.seed),
+    )
+    out = Path(cfg.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(doc, indent=1, allow_nan=False))
+    temps = None
+    if cfg.temperatures:
+        from uatorchrl.modules.temperature import TemperatureScaler
+
+        scaler = TemperatureScaler.load(cfg.temperatures)
+        temps = {}
+        for t in doc["tasks"]:
+            if t in scaler.tasks:
+                tt = scaler.temperature(t)
+                temps[t] = tt["translation"] if isinstance(tt, dict) else tt
+    if doc["comparisons"]:
+        first = doc["comparisons"][0]
+        if temps is not None and not all(t in temps for t in first["per_task"]):
+            temps = None  # the panel needs every task's T
+        from uatorchrl.machine import machine_summary
+
+        plot_gain_per_task(
+            doc, out.parent / "gain_per_task.png", a=first["a"], b=first["b"],
+            temperatures=temps, footnote=machine_summary(),
+        )  # fmt: skip
+    return doc
