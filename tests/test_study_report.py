@@ -18,6 +18,7 @@ from uatorchrl.evaluation.study_report import (
     holm,
     parse_arm,
     parse_comparison,
+    parse_variation,
     study_document,
     variations_document,
 )
@@ -193,3 +194,13 @@ def test_variations_document(folders, tmp_path):
     (c,) = nominal["comparisons"]
     assert {"a", "b", "pairs", "diff_points", "ci95", "p_mcnemar"} <= set(c)
     assert "p_holm" not in c and c["pairs"] == 3 * len(SEEDS)
+    # the same through the command
+    vout = tmp_path / "variations.json"
+    args = ["study", f"arms=[greedy={root / 'main'},ua-calibrated={root / 'main'}]",
+            "secondary=[]", f"out={tmp_path / 'study.json'}", "bootstrap=200",
+            f"variations=[nominal@0={root / 'main'},camera_shift@1.0={shifted}]",
+            "variation_comparisons=[ua-calibrated vs greedy]", f"variations_out={vout}"]  # fmt: skip
+    assert main(args) == 0
+    assert json.loads(vout.read_text()) == doc
+    with pytest.raises(ConfigError, match="not 'name@magnitude"):
+        parse_variation("camera_shift=outputs/x")

@@ -381,6 +381,16 @@ class StudyConfig:
     )
     tasks: list[str] | None = _help("null: every task an arm ran", None)
     temperatures: str | None = _help("temperatures.json for the gain-vs-log-T panel", None)
+    variations: list[str] = _help(
+        'deployment variations "name@magnitude=<evaluate folder>" (one run per variation and '
+        "magnitude, every strategy in it; nominal@0=<folder> for the unvaried env); empty: none",
+        factory=list,
+    )
+    variation_comparisons: list[str] = _help(
+        'comparisons per variation, "a vs b" (strategies of its folder)',
+        factory=lambda: ["ua-calibrated vs greedy", "ua-uncalibrated vs greedy"],
+    )
+    variations_out: str = _help("where variations.json goes", "docs/results/variations.json")
     bootstrap: int = _help("paired-bootstrap resamples", 10000)
     seed: int = _help("bootstrap seed", 0)
     out: str = _help("where study.json goes (the figure beside it)", "docs/results/study.json")

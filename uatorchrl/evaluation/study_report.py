@@ -47,6 +47,7 @@ __all__ = [
     "load_arm",
     "parse_arm",
     "parse_comparison",
+    "parse_variation",
     "plot_gain_per_task",
     "study_document",
     "variations_document",
@@ -347,8 +348,33 @@ def plot_gain_per_task(
     return path
 
 
+def parse_variation(spec: str) -> tuple[str, float, str]:
+    """``"name@magnitude=folder"`` -> ``(name, magnitude, folder)``.
+
+    Examples:
+        >>> parse_variation("distractors@0.5=outputs/var/d05")
+        ('distractors', 0.5, 'outputs/var/d05')
+
+    Raises:
+        ConfigError: not of that form.
+    """
+    head, sep, folder = spec.partition("=")
+    name, at, mag = head.partition("@")
+    try:
+        magnitude = float(mag)
+    except ValueError:
+        magnitude = math.nan
+    if not sep or not at or not name or not folder or math.isnan(magnitude):
+        raise ConfigError(
+            f"variation {spec!r} is not 'name@magnitude=<evaluate folder>', e.g. "
+            "'distractors@1.0=outputs/var/distractors' or 'nominal@0=outputs/study'"
+        )
+    return name, magnitude, folder
+
+
 def study(cfg) -> dict[str, Any]:
-    """``uatorchrl study``: write ``cfg.out`` (``study.json``) and ``gain_per_task.png`` beside it.
+    """``uatorchrl study``: write ``cfg.out`` (``study.json``) and ``gain_per_task.png`` beside it;
+    with ``cfg.variations``, ``cfg.variations_out`` (``variations.json``) too.
 
     Args:
         cfg: a :class:`~uatorchrl.config.StudyConfig`.
@@ -393,4 +419,24 @@ def study(cfg) -> dict[str, Any]:
             doc, out.parent / "gain_per_task.png", a=first["a"], b=first["b"],
             temperatures=temps, footnote=machine_summary(),
         )  # fmt: skip
+    if cfg.variations:
+        pairs = [parse_comparison(c) for c in cfg.variation_comparisons]
+        names = sorted({x for p in pairs for x in p})
+        entries = []
+        for spec in cfg.variations:
+            name, magnitude, folder = parse_variation(spec)
+            entries.append(
+                {"name": name, "magnitude": magnitude, "arms": {s: (folder, s) for s in names}}
+            )
+        var = variations_document(
+            entries,
+            comparisons=pairs,
+            tasks=cfg.tasks,
+            n_boot=int(cfg.bootstrap),
+            seed=int(cfg.seed),
+        )
+        vout = Path(cfg.variations_out)
+        vout.parent.mkdir(parents=True, exist_ok=True)
+        vout.write_text(json.dumps(var, indent=1, allow_nan=False))
+        doc = {**doc, "variations_file": str(vout)}
     return doc
