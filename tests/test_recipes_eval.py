@@ -300,3 +300,11 @@ def test_evaluate_under_a_variation(tiny_checkpoint, tmp_path, capsys, pickcube_
     assert rows[1]["digest"] != varied["digest"]  # the noise changed the cloud it saw
     assert run("evaluate", common + ["variation.preset=nosuch"]) == 2
     assert "unknown variation preset" in capsys.readouterr().err
+    # with distractors the keyframe log says where the argmax and the chosen voxel lay
+    assert run("evaluate", common + ["variation.preset=distractors"]) == 0
+    kf = json.loads((out / "keyframes.jsonl").read_text().splitlines()[-1])
+    assert kf["argmax_on_distractor"] in (0.0, 1.0) and kf["chosen_on_distractor"] in (0.0, 1.0)
+    assert kf["argmax_distractor_cm"] >= 0.0 and kf["argmax_task_cm"] >= 0.0
+    summary = json.loads((out / "results.json").read_text())["distractors"][TASK]["greedy"]
+    assert summary["keyframes"] == 1
+    assert summary["argmax_on_distractor"] == kf["argmax_on_distractor"]

@@ -42,10 +42,16 @@ from uatorchrl.evaluation.stats import (
     success_rate,
     wilson_interval,
 )
-from uatorchrl.evaluation.store import current_rows
+from uatorchrl.evaluation.store import current_rows, read_keyframes
 from uatorchrl.machine import cpu_model, machine_summary
 
-__all__ = ["abstention_summary", "markdown_table", "summarise", "video_links"]
+__all__ = [
+    "abstention_summary",
+    "distractor_summary",
+    "markdown_table",
+    "summarise",
+    "video_links",
+]
 
 _ABSTAIN = "+abstain"  # uatorchrl.policy.ABSTAIN (the report does not import the policy)
 
@@ -112,6 +118,7 @@ def summarise(run: dict[str, Any], rows: list[dict[str, Any]], out: Path) -> dic
                 "per_task": per_task,
             }
     abstention = abstention_summary(run, by)
+    distractors = distractor_summary(run, read_keyframes(out, current_rows(run, rows)))
     result = {
         "config": dict(run),
         "machine": machine_info(),
@@ -121,6 +128,8 @@ def summarise(run: dict[str, Any], rows: list[dict[str, Any]], out: Path) -> dic
     }
     if abstention:
         result["abstention"] = abstention
+    if distractors:
+        result["distractors"] = distractors
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(result, indent=1, default=str))
     with open(out / "results.csv", "w", newline="") as f:
@@ -272,6 +281,45 @@ def _abstention_counts(eps: dict[Any, dict[str, Any]], ref: dict[Any, dict[str, 
             if k not in asked and bool(eps[k]["success"]) != bool(ref[k]["success"])
         ),
     }
+
+
+def distractor_summary(run: dict[str, Any], keyframes: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per task and strategy, how often the argmax and the chosen voxel lay on a distractor.
+
+    Reads the keyframe log's ``argmax_on_distractor`` / ``chosen_on_distractor`` (logged only
+    when the scene has distractors); ``{}`` without them.
+
+    Returns:
+        ``{task: {strategy: {"keyframes", "argmax_on_distractor", "chosen_on_distractor"}}}``
+        (shares of the keyframes).
+
+    Examples:
+        >>> kfs = [{"task": "T", "strategy": "greedy", "argmax_on_distractor": x,
+        ...         "chosen_on_distractor": x} for x in (1.0, 0.0, 0.0, 1.0)]
+        >>> distractor_summary({"tasks": ["T"], "strategies": ["greedy"]}, kfs)["T"]["greedy"]
+        {'keyframes': 4, 'argmax_on_distractor': 0.5, 'chosen_on_distractor': 0.5}
+    """
+    out: dict[str, Any] = {}
+    for task in run["tasks"]:
+        for s in run["strategies"]:
+            rows = [
+                k
+                for k in keyframes
+                if k.get("task") == task
+                and k.get("strategy") == s
+                and k.get("argmax_on_distractor") is not None
+            ]
+            if rows:
+                out.setdefault(task, {})[s] = {
+                    "keyframes": len(rows),
+                    "argmax_on_distractor": float(
+                        np.mean([k["argmax_on_distractor"] for k in rows])
+                    ),
+                    "chosen_on_distractor": float(
+                        np.mean([k["chosen_on_distractor"] for k in rows])
+                    ),
+                }
+    return out
 
 
 def abstention_markdown(abstention: dict[str, Any]) -> str:
