@@ -353,3 +353,20 @@ def test_time_limit_stops_checkpointed_and_resumes(demo_root, tmp_path):
     assert res["step"] == 2
     assert [p.name for p in res["snapshots"]] == ["policy_step1.pt"]
     assert torch.load(out / "policy_step1.pt", weights_only=False)["metadata"]["steps"] == 1
+
+
+def test_a_resumed_run_keeps_its_held_out_episodes(demo_root):
+    # re-recorded demos can differ in a few seeds, which moves a fresh split: the checkpoint's
+    # held-out episodes stay held out (never trained on), those missing from the demos drop out
+    from uatorchrl.data.demos import load_demos
+    from uatorchrl.trainer import load_keyframes
+
+    cfg = _cfg(demo_root, "unused")
+    _, _, fresh, _ = load_keyframes(cfg, [TASK])
+    seeds = sorted(int(s) for s in load_demos(demo_root, TASK, SPLIT)["episode_seed"].unique())
+    other = [s for s in seeds if s not in fresh[TASK]]
+    assert len(seeds) == 2 and len(other) == 1
+    train_kf, val_kf, held, _ = load_keyframes(cfg, [TASK], {TASK: other + [123_456_789]})
+    assert held == {TASK: other}
+    assert set(val_kf["episode_seed"].flatten().tolist()) == set(other)
+    assert not set(train_kf["episode_seed"].flatten().tolist()) & set(other)

@@ -85,14 +85,26 @@ def snapshot_steps(fractions: list[float], steps: int) -> list[int]:
     return sorted({max(1, round(f * steps)) for f in fractions})
 
 
-def load_keyframes(cfg: TrainConfig, tasks: list[str]):
-    """(train keyframes, val keyframes, held-out seeds, instructions) over all tasks."""
+def load_keyframes(
+    cfg: TrainConfig, tasks: list[str], held_out: dict[str, list[int]] | None = None
+):
+    """(train keyframes, val keyframes, held-out seeds, instructions) over all tasks.
+
+    ``held_out``: a resumed run's held-out seeds (its checkpoint's). They stay held out, so an
+    episode validated on before is never trained on after (recorded demos can differ in a few
+    seeds from the first recording: an expert that succeeded once may fail when re-run); a held-out
+    seed missing from the demos is dropped, and a task the checkpoint has none for is split anew.
+    """
     per_task = {t: load_demos(cfg.demos, t, cfg.split) for t in tasks}
     seeds = {
         t: sorted({int(s) for s in d["episode_seed"].flatten().tolist()})
         for t, d in per_task.items()
     }
     held = split_episodes(seeds, cfg.val_fraction, cfg.seed)
+    if held_out:
+        for t in held:
+            if t in held_out:
+                held[t] = [int(x) for x in held_out[t] if int(x) in set(seeds[t])]
     train, val = [], []
     for t, d in per_task.items():
         ep = d["episode_seed"].flatten().tolist()
@@ -169,7 +181,9 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     logger = make_logger(cfg.logger, out)  # a missing logger package fails before any work
     out.mkdir(parents=True, exist_ok=True)
 
-    train_kf, val_kf, held, instructions = load_keyframes(cfg, tasks)
+    train_kf, val_kf, held, instructions = load_keyframes(
+        cfg, tasks, ckpt.get("held_out") if ckpt is not None else None
+    )
     if ckpt is not None:
         enc_state = ckpt["encoder"]
     else:
@@ -207,8 +221,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
             logger.load_state_dict(ckpt["logger"])
         if ckpt.get("held_out") != held:
             print(
-                f"warning: held-out episodes differ from the checkpoint's "
-                f"({ckpt.get('held_out')} vs {held}); the demos changed?",
+                f"warning: held-out episodes missing from the demos: the checkpoint's "
+                f"{ckpt.get('held_out')}, kept {held}; the demos changed?",
                 file=sys.stderr,
             )
 
