@@ -254,6 +254,12 @@ def test_sparse_equals_the_released_rules_at_smaller_sizes(seed, tau, top_k, rou
         assert ref == flat_of(out.greedy_index, shape)
     else:
         assert flat_of(out.index, shape) == ref
+    # with the released tie rule every case is the released code's choice
+    released = select_voxel(
+        logits, "sparse", tau, "euclidean", search_size=8, search_step=2, alpha=1e-6,
+        top_k=top_k, center="trunc", ties="released",
+    )  # fmt: skip
+    assert flat_of(released.index, shape) == ref
 
 
 # ----------------------------------------------------------------------------------------

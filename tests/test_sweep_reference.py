@@ -394,3 +394,75 @@ def test_sweep_calibrated_fits_each_fold_on_the_other_episodes(
     assert result["chosen"] == {"tau": 1.5, "distance": "euclidean", "selection": "exact"}
     assert result["calibrated"] is True
     check_written(result, tmp_path)
+
+
+# ----------------------------------------------------------------------------------------
+# The selector family in the sweep, and the chosen one in evaluate
+# ----------------------------------------------------------------------------------------
+FAMILY = [
+    (100, "near", (0, 0, 0)), (100, "near", (0, 0, 0)), (101, "near", (0, 0, 0)),
+    (101, "wide", EDGE), (102, "wide", EDGE), (102, "wide", EDGE),
+    (103, "narrow", (0, 0, 0)), (103, "narrow", (0, 0, 0)),
+    (104, "easy", (0, 0, 0)), (104, "easy", (0, 0, 0)),
+]  # fmt: skip
+
+
+def test_the_sweep_tries_the_whole_selector_family(monkeypatch, tmp_path) -> None:
+    """The known-winner keyframes of ``test_sweep_known_winner_every_row``, by hand:
+
+    * restricted beta 0.3: only voxels with p >= 0.3 max p are scored; in near, wide and narrow
+      that is greedy's spike alone (the blob voxels hold 1/10, 1/23, 1/10 of it), so it hits
+      what greedy hits: easy only, 0.2;
+    * region 0.05: voxels with p >= 0.05 max p form the regions. near: the spike (10 units) and
+      the blob (27 voxels of 1 > 0.5): the blob wins, and every voxel of the 27-cube is within
+      2 voxels of the target; wide: 0.05 x 23 = 1.15 > 1, the blob is below the threshold and
+      the spike is the only region; narrow: spike 10, blob 19, decoy 21.6: the decoy. So
+      3 + 0 + 0 + 2 = 0.5;
+    * the released setting: the transcription of the authors' code, keyframe by keyframe.
+    """
+    from test_selector_reference import released_algorithm2  # tests/ is on the path
+
+    install(monkeypatch, {"T": FAMILY})
+    cfg = config(
+        tmp_path, "taus=[2.0]", "betas=[0.3]", "region_thresholds=[0.05]", "released=true",
+        "folds=5", "episodes=5", "calibrated=false",
+    )  # fmt: skip
+    result = sweep_mod.sweep(cfg)
+    by = {(r["method"], r.get("beta"), r.get("region_threshold")): r for r in result["candidates"]}
+    assert set(by) == {("greedy", None, None), ("exact", None, None), ("restricted", 0.3, None),
+                       ("region", None, 0.05), ("sparse", None, None)}  # fmt: skip
+    assert by["restricted", 0.3, None]["hit_rate"] == pytest.approx(0.2, abs=1e-12)
+    assert by["region", None, 0.05]["hit_rate"] == pytest.approx(0.5, abs=1e-12)
+    want = []
+    for _, kind, shift in FAMILY:
+        f, _ = released_algorithm2(heatmap(kind))
+        got = (f // (V * V), (f // V) % V, f % V)
+        want.append(math.dist(got, target_of(shift)) <= 2.0)
+    assert by["sparse", None, None]["hit_rate"] == pytest.approx(sum(want) / len(want), abs=1e-12)
+    assert result["chosen"] == {"tau": 2.0, "distance": "euclidean", "selection": "exact"}
+
+
+def test_evaluate_reads_a_chosen_family_member_from_the_selector_file(tmp_path) -> None:
+    from uatorchrl.checkpoint import export_policy
+    from uatorchrl.config import EvaluateConfig
+    from uatorchrl.evaluation.evaluate import resolve
+    from uatorchrl.modules import VoxelActor, VoxelActorConfig
+
+    ckpt = tmp_path / "policy.pt"
+    cfg_a = VoxelActorConfig(voxels=8, patch=4, feat_dim=8, n_latents=4, latent_dim=16, depth=1)
+    export_policy(VoxelActor.from_config(cfg_a), ckpt, tasks=["PickCube-v1"])
+    sel = tmp_path / "selector.json"
+    chosen = {**sweep_mod.RELEASED}
+    chosen["selection"] = chosen.pop("method")
+    for pick, extra in (
+        (chosen, {"search_step": 2, "alpha": 1e-6, "center": "trunc", "ties": "released"}),
+        ({"tau": 3.0, "distance": "euclidean", "selection": "restricted", "beta": 0.5},
+         {"beta": 0.5}),
+        ({"tau": 5.0, "distance": "euclidean", "selection": "region", "region_threshold": 0.1},
+         {"region_threshold": 0.1, "connectivity": 6}),
+    ):  # fmt: skip
+        sel.write_text(json.dumps({"chosen": pick}))
+        run = resolve(load_config(EvaluateConfig, overrides=[
+            f"checkpoint={ckpt}", f"selector_file={sel}", "strategies=[greedy,ua-uncalibrated]"]))  # fmt: skip
+        assert run["selection"] == pick["selection"] and run["tau"] == pick["tau"]
+        assert run["selector_extra"] == extra

@@ -89,6 +89,20 @@ class SelectorConfig:
     )
     distance: str = _help("euclidean: |a - a'| < tau; squared: |a - a'|^2 < tau", "euclidean")
     search_size: float | None = _help("Algorithm 2's search box side D (voxels)", None)
+    search_step: int = _help("Algorithm 2's sampling step inside the box (released code: 2)", 1)
+    alpha: float | None = _help(
+        "Algorithm 2's probability threshold (null: 1/|A|, the paper; released code: 1e-6)", None
+    )
+    top_k: int = _help("Algorithm 2 keeps at most this many actions above alpha", 4000)
+    center: str = _help(
+        "Algorithm 2's box centre: mean of the kept voxels (paper) or trunc (released code)",
+        "mean",
+    )
+    ties: str = _help(
+        "Algorithm 2's ties: paper (greedy if among the best, else the first) or released "
+        "(any tie: the most probable kept action)",
+        "paper",
+    )
     beta: float = _help(
         "restricted: score only voxels with p >= beta * max p (0: exact, 1: greedy)", 0.3
     )
@@ -298,6 +312,18 @@ class SweepConfig:
     )
     distances: list[str] = _help("euclidean and/or squared", factory=lambda: ["euclidean"])
     search_sizes: list[float] = _help("Algorithm 2's D values to try as well", factory=list)
+    betas: list[float] = _help(
+        "restricted (Algorithm 1 over p >= beta max p): beta values to try, crossed with taus",
+        factory=list,
+    )
+    region_thresholds: list[float] = _help(
+        "region (most probable voxel of the heaviest region): thresholds to try", factory=list
+    )
+    released: bool = _help(
+        "also try the authors' released setting (Algorithm 2: alpha 1e-6, top 4000, D 20 step "
+        "2, truncated centre, their tie rule, tau 5 Euclidean)",
+        False,
+    )
     tolerance: float = _help("a hit: the chosen voxel within this many voxels of the expert's", 2.0)
     calibrated: bool = _help("select on temperature-scaled logits (fitted per fold)", True)
     temperature_modes: list[str] = _help(

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -103,7 +104,33 @@ def candidates(cfg: SweepConfig) -> list[dict[str, Any]]:
         add({"method": "exact", "tau": t, "distance": d, "search_size": None})
         for s in cfg.search_sizes:
             add({"method": "sparse", "tau": t, "distance": d, "search_size": s})
+        for beta in cfg.betas:
+            add(
+                {"method": "restricted", "tau": t, "distance": d, "search_size": None, "beta": beta}
+            )
+    for r in cfg.region_thresholds:
+        add({"method": "region", "tau": None, "distance": None, "search_size": None,
+             "region_threshold": r})  # fmt: skip
+    if cfg.released:
+        add(dict(RELEASED))
     return out
+
+
+RELEASED: dict[str, Any] = {
+    "method": "sparse",
+    "tau": 5.0,
+    "distance": "euclidean",
+    "search_size": 20.0,
+    "search_step": 2,
+    "alpha": 1e-6,
+    "top_k": 4000,
+    "center": "trunc",
+    "ties": "released",
+}
+"""The authors' released setting (Algorithm 2 as their code runs it): ``sweep released=true``."""
+
+_EXTRA = ("search_step", "alpha", "top_k", "center", "ties", "beta", "region_threshold")
+"""Candidate keys passed to :func:`~uatorchrl.modules.selector.select_voxel` when present."""
 
 
 def choose(
@@ -127,7 +154,10 @@ def choose(
     tasks = list(per_task)
     mean = [float(np.mean([per_task[t][i] for t in tasks])) for i in range(len(cands))]
     # ties (equal to 6 decimals) go to the smaller tau, then to exact over sparse
-    order = sorted(range(1, len(cands)), key=lambda i: (-round(mean[i], 6), cands[i]["tau"], i))
+    order = sorted(
+        range(1, len(cands)),
+        key=lambda i: (-round(mean[i], 6), cands[i]["tau"] or math.inf, i),  # region: no tau
+    )
     return order[0], mean
 
 
@@ -141,10 +171,13 @@ def hits(
     """0/1 per keyframe: is the candidate's voxel within ``tol`` voxels of the target?"""
     grid = tuple(logits.shape[-3:])
     kw: dict[str, Any] = {}
-    if cand["method"] != "greedy":
+    if cand["method"] == "region":
+        kw = {"region_threshold": cand["region_threshold"]}
+    elif cand["method"] != "greedy":
         kw = {"tau": cand["tau"], "distance": cand["distance"]}
         if cand["search_size"]:
             kw["search_size"] = cand["search_size"]
+        kw.update({k: cand[k] for k in _EXTRA if k in cand})
     sel = select_voxel(logits, cand["method"], **kw).index  # [B, 3]
     tgt = unflatten_translation_index(target.reshape(-1), grid)
     return ((sel.float() - tgt.float()).norm(dim=-1) <= tol).numpy().astype(np.float64)
@@ -205,6 +238,9 @@ def sweep(cfg: SweepConfig) -> dict[str, Any]:
     chosen = {"tau": c["tau"], "distance": c["distance"], "selection": c["method"]}
     if c["search_size"]:
         chosen["search_size"] = c["search_size"]
+    chosen.update({k: c[k] for k in _EXTRA if k in c})  # evaluate's selector.* keys
+    if c["method"] == "region":  # evaluate needs numbers: region ignores them
+        chosen["tau"], chosen["distance"] = 5.0, "euclidean"
     if _crossed(cfg):
         chosen["temperature_mode"] = c["temperature_mode"]
     result = {
@@ -268,6 +304,12 @@ def _fold_temperatures(cache: Any, train: torch.Tensor, modes: Sequence[str]) ->
 def _name(c: dict[str, Any]) -> str:
     if c["method"] == "greedy":
         return "greedy"
+    if c["method"] == "region":
+        return f"region threshold {c['region_threshold']:g}"
+    if c == RELEASED or {k: c.get(k) for k in RELEASED} == RELEASED:
+        mode = f", {c['temperature_mode']} T" if c.get("temperature_mode") else ""
+        return f"released setting (sparse, alpha 1e-6, D 20 step 2, tau 5{mode})"
     extra = f", D {c['search_size']:g}" if c["search_size"] else ""
+    extra += f", beta {c['beta']:g}" if "beta" in c else ""
     mode = f", {c['temperature_mode']} T" if c.get("temperature_mode") else ""
     return f"{c['method']} tau {c['tau']:g} ({c['distance']}{extra}{mode})"

@@ -56,9 +56,33 @@ _SELECTOR_FILE_KEYS = {
     "distance": "distance",
     "selection": "method",
     "search_size": "search_size",
+    **{
+        k: k
+        for k in (
+            "search_step",
+            "alpha",
+            "top_k",
+            "center",
+            "ties",
+            "beta",
+            "region_threshold",
+            "connectivity",
+            "tau_cm",
+            "search_size_cm",
+        )
+    },
 }
 """selector.json's ``chosen`` keys -> ``selector.*`` config keys."""
 
+
+SPARSE_DEFAULTS = {
+    "search_step": 1,
+    "alpha": None,
+    "top_k": 4000,
+    "center": "mean",
+    "ties": "paper",
+}
+"""Algorithm 2's settings beyond tau and D, at the paper's values (``selector.*``)."""
 
 SELECTION_METHODS = ("exact", "sparse", "restricted", "region")
 """The uncertainty-aware selection methods an evaluation accepts (``selector.method``)."""
@@ -76,6 +100,10 @@ def selector_extra(selector: dict[str, Any]) -> dict[str, Any]:
     """
     keys = {"restricted": ("beta",), "region": ("region_threshold", "connectivity")}
     out = {k: selector[k] for k in keys.get(selector["method"], ())}
+    if selector["method"] == "sparse":  # only where not the default: older fingerprints stay
+        for k, default in SPARSE_DEFAULTS.items():
+            if selector.get(k, default) != default:
+                out[k] = selector[k]
     for k in ("tau_cm", "search_size_cm"):
         if selector.get(k) is not None:
             out[k] = selector[k]

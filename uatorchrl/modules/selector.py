@@ -486,6 +486,7 @@ def _select_sparse_one(
     alpha: float | None,
     top_k: int,
     center: str,
+    ties: str = "paper",
 ) -> tuple[int, float, int]:
     shape = tuple(logits.shape)
     greedy = _greedy(logits)
@@ -518,7 +519,11 @@ def _select_sparse_one(
         diff = box[start : start + 256, None, :] - kept_idx[None]
         near = (diff * diff).sum(-1) <= d2max
         scores[start : start + 256] = (near.double() * q).sum(-1)
-    chosen, best = _pick([_best(scores, flat_translation_index(box, shape))], greedy)
+    best_score, winners = _best(scores, flat_translation_index(box, shape))
+    if ties == "released" and len(winners) > 1:
+        # the released code: any tie executes the most probable kept action (the argmax)
+        return greedy, best_score, greedy
+    chosen, best = _pick([(best_score, winners)], greedy)
     return chosen, best, greedy
 
 
@@ -755,6 +760,7 @@ def select_voxel(
     alpha: float | None = None,
     top_k: int = 4000,
     center: Literal["mean", "trunc"] = "mean",
+    ties: Literal["paper", "released"] = "paper",
     beta: float = 0.3,
     region_threshold: float = 0.05,
     connectivity: int = 6,
@@ -782,6 +788,10 @@ def select_voxel(
         top_k: Algorithm 2 keeps at most this many actions above ``alpha``.
         center: Algorithm 2's centre: ``"mean"`` of the kept voxels (the paper) or ``"trunc"``
             (the mean truncated to integers, as the released code).
+        ties: Algorithm 2's tie rule: ``"paper"`` (the greedy voxel if it is among the best
+            candidates, else the first in C order, as every method here) or ``"released"`` (any
+            tie executes the most probable kept action, as the released code does; with a
+            search step above 1 the greedy voxel is often not a candidate).
         beta: ``"restricted"``: only voxels with ``p >= beta * max p`` (in ``[0, 1]``) are
             scored. ``0`` is ``"exact"``; ``1`` keeps the maximal-logit voxels only, i.e.
             ``"greedy"`` unless several voxels share the maximal logit (then the one of them
@@ -858,6 +868,7 @@ def select_voxel(
         search_step=search_step,
         top_k=top_k,
         center=center,
+        ties=ties,
         beta=beta,
         region_threshold=region_threshold,
         connectivity=connectivity,
@@ -882,7 +893,9 @@ def select_voxel(
             elif method == "exact":
                 c, sc, gf = _select_exact_one(g, t, distance)
             elif method == "sparse":
-                c, sc, gf = _select_sparse_one(g, t, distance, d, search_step, alpha, top_k, center)
+                c, sc, gf = _select_sparse_one(
+                    g, t, distance, d, search_step, alpha, top_k, center, ties
+                )
             elif method == "restricted":
                 c, sc, gf = _select_restricted_one(g, t, distance, float(beta))
             else:
@@ -944,6 +957,7 @@ def _check_args(
     search_step,
     top_k,
     center,
+    ties="paper",
     beta=0.3,
     region_threshold=0.05,
     connectivity=6,
@@ -956,6 +970,8 @@ def _check_args(
         )
     if center not in ("mean", "trunc"):
         raise ValueError(f"center must be 'mean' or 'trunc', got {center!r}")
+    if ties not in ("paper", "released"):
+        raise ValueError(f"ties must be 'paper' or 'released', got {ties!r}")
     if tau is not None:
         _check_tau(tau)
     _check_fraction("beta", beta)
@@ -1015,7 +1031,7 @@ class UncertaintyAwareSelector(TensorDictModuleBase):
         grid_size: expected ``V`` (an int or a 3-tuple); ``None`` accepts any grid.
         logits_key: where the (scaled) logits live; default ``"scaled_logits"``.
         discrete_heads: heads that stay argmax.
-        search_size, search_step, alpha, top_k, center: Algorithm 2's settings.
+        search_size, search_step, alpha, top_k, center, ties: Algorithm 2's settings.
         beta: ``"restricted"``'s plausibility fraction (default 0.3).
         region_threshold, connectivity: ``"region"``'s settings (default 0.05, 6).
         tau_cm, search_size_cm: ``tau`` / ``D`` in centimetres (exclusive with ``tau`` /
@@ -1063,6 +1079,7 @@ class UncertaintyAwareSelector(TensorDictModuleBase):
         alpha: float | None = None,
         top_k: int = 4000,
         center: Literal["mean", "trunc"] = "mean",
+        ties: Literal["paper", "released"] = "paper",
         beta: float = 0.3,
         region_threshold: float = 0.05,
         connectivity: int = 6,
@@ -1082,6 +1099,7 @@ class UncertaintyAwareSelector(TensorDictModuleBase):
             search_step=search_step,
             top_k=top_k,
             center=center,
+            ties=ties,
             beta=beta,
             region_threshold=region_threshold,
             connectivity=connectivity,
@@ -1110,6 +1128,7 @@ class UncertaintyAwareSelector(TensorDictModuleBase):
             alpha=alpha,
             top_k=top_k,
             center=center,
+            ties=ties,
             beta=beta,
             region_threshold=region_threshold,
             connectivity=connectivity,
