@@ -255,6 +255,13 @@ def test_sweep_known_winner_every_row(monkeypatch: pytest.MonkeyPatch, tmp_path:
     for row, want in zip(result["candidates"], per_task, strict=True):
         assert row["per_task"] == pytest.approx(want, abs=1e-12)
     assert result["chosen"] == {"tau": 2.0, "distance": "euclidean", "selection": "exact"}
+    # headroom by hand: greedy misses 8 of 10; tau 2.0 rescues near x3 and wide x3, loses none;
+    # tau 1.5 rescues near x3 and narrow x2
+    h = result["headroom"]["T"]
+    assert h["greedy_miss"] == pytest.approx(0.8) and h["best_candidate"].startswith("exact tau 2")
+    assert (h["rescued"], h["lost"]) == (pytest.approx(0.6), 0.0)
+    assert result["candidates"][2]["rescued"] == {"T": pytest.approx(0.5)}
+    assert result["candidates"][2]["lost"] == {"T": 0.0}
     assert result["greedy_hit_rate"] == pytest.approx(0.2, abs=1e-12)
     assert result["best_hit_rate"] == pytest.approx(0.8, abs=1e-12)
     assert result["tasks"] == ["T"] and result["folds"] == 5 and result["calibrated"] is False

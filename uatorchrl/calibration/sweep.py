@@ -200,6 +200,7 @@ def sweep(cfg: SweepConfig) -> dict[str, Any]:
     check_tasks(info["tasks"], tasks, cfg.checkpoint)
     cands = candidates(cfg)
     per_task: dict[str, list[list[float]]] = {}
+    swings: dict[str, list[tuple[float, float]]] = {}
     for task in tasks:
         kf, seeds, cache = calibration_set(
             actor, cfg.demos, task, cfg.split, cfg.episodes, cfg.batch
@@ -224,6 +225,12 @@ def sweep(cfg: SweepConfig) -> dict[str, Any]:
                 z = scaled[c.get("temperature_mode") or modes[0]]
                 scores[i].extend(hits(z, target, c, cfg.tolerance).tolist())
         per_task[task] = [[float(np.mean(s))] for s in scores]
+        g = np.asarray(scores[0], dtype=bool)
+        # per candidate: keyframes greedy misses and it hits (rescued), and the reverse (lost)
+        swings[task] = [
+            (float(np.mean(~g & np.asarray(x, bool))), float(np.mean(g & ~np.asarray(x, bool))))
+            for x in scores
+        ]
         best_i = int(np.argmax([s[0] for s in per_task[task]]))
         print(
             f"{task}: greedy hit rate {per_task[task][0][0]:.3f}; best {_name(cands[best_i])} "
@@ -231,9 +238,30 @@ def sweep(cfg: SweepConfig) -> dict[str, Any]:
         )
     best, mean = choose(cands, {t: [r[0] for r in per_task[t]] for t in tasks})
     rows = [
-        {**c, "hit_rate": mean[i], "per_task": {t: per_task[t][i][0] for t in tasks}}
+        {
+            **c,
+            "hit_rate": mean[i],
+            "per_task": {t: per_task[t][i][0] for t in tasks},
+            "rescued": {t: swings[t][i][0] for t in tasks},
+            "lost": {t: swings[t][i][1] for t in tasks},
+        }
         for i, c in enumerate(cands)
     ]
+    # the offline headroom per task: how often greedy misses, and the best candidate's swing
+    headroom = {}
+    for t in tasks:
+        j = (
+            max(range(1, len(cands)), key=lambda i: (per_task[t][i][0], -i))
+            if len(cands) > 1
+            else 0
+        )
+        headroom[t] = {
+            "greedy_miss": 1.0 - per_task[t][0][0],
+            "best_candidate": _name(cands[j]),
+            "best_hit_rate": per_task[t][j][0],
+            "rescued": swings[t][j][0],
+            "lost": swings[t][j][1],
+        }
     c = cands[best]
     chosen = {"tau": c["tau"], "distance": c["distance"], "selection": c["method"]}
     if c["search_size"]:
@@ -254,6 +282,7 @@ def sweep(cfg: SweepConfig) -> dict[str, Any]:
         "chosen": chosen,
         "greedy_hit_rate": mean[0],
         "best_hit_rate": mean[best],
+        "headroom": headroom,
         "candidates": rows,
     }
     out = (
