@@ -42,6 +42,7 @@ from uatorchrl.config import (
     FailureConfig,
     FaithfulnessConfig,
     ImportTrajectoriesConfig,
+    OnlineCheckConfig,
     StudyConfig,
     SweepConfig,
     TrainConfig,
@@ -193,6 +194,19 @@ def run_failure(cfg: FailureConfig) -> None:
     print(Path(cfg.out, TABLES_FILE).read_text())
 
 
+def run_online_check(cfg: OnlineCheckConfig) -> None:
+    """The online check of the sweep's best candidates; print the table."""
+    from uatorchrl.evaluation.online_check import online_check
+
+    ev = online_check(cfg)
+    for name, c in ev["candidates"].items():
+        off = c.get("offline", {})
+        print(
+            f"{name:>11}: success {c['success']:.3f}, discordance with greedy "
+            f"{c['discordance_with_greedy']:.3f}  {off.get('method', '')} tau {off.get('tau', '')}"
+        )
+
+
 def run_study(cfg: StudyConfig) -> None:
     """study.json and the gain-per-task figure from evaluation folders; print the comparisons."""
     from uatorchrl.evaluation.study_report import study
@@ -234,6 +248,9 @@ COMMANDS: dict[str, Command] = {
     ),
     "failure": Command(
         FailureConfig, run_failure, "failure prediction, selective deployment, conformal sets"
+    ),
+    "online-check": Command(
+        OnlineCheckConfig, run_online_check, "the sweep's best selectors vs greedy on calib seeds"
     ),
     "study": Command(StudyConfig, run_study, "study.json: paired comparisons of evaluation runs"),
 }

@@ -50,6 +50,7 @@ __all__ = [
     "FaithfulnessConfig",
     "ImportTrajectoriesConfig",
     "ModelConfig",
+    "OnlineCheckConfig",
     "SelectorConfig",
     "StudyConfig",
     "SweepConfig",
@@ -384,6 +385,35 @@ class EvaluateConfig:
     bootstrap: int = _help("paired-bootstrap resamples for the CI", 10000)
     logger: str | None = _help("also log the success table to csv/tensorboard/wandb/mlflow", None)
     progress: bool = _help("progress bar", True)
+
+
+@dataclass
+class OnlineCheckConfig:
+    """``uatorchrl online-check``: the sweep's best candidates vs greedy on calib-split seeds."""
+
+    checkpoint: str = _help("policy checkpoint", DEFAULT_CHECKPOINT)
+    selector_file: str = _help(
+        "the sweep's selector.json (read for its candidates, updated with the winner)",
+        "checkpoints/calibration/selector.json",
+    )
+    temperatures: str | None = _help(
+        "shared temperatures (uatorchrl calibrate)", "checkpoints/calibration/temperatures.json"
+    )
+    per_head_temperatures: str | None = _help(
+        "per-head temperatures, for per_head candidates (uatorchrl calibrate per_head=true)", None
+    )
+    top: int = _help("how many of the best offline candidates run online", 4)
+    tasks: list[str] | None = _help("null: the checkpoint's tasks", None)
+    split: str = _help("seed split (calib only: test seeds never choose)", "calib")
+    seed_offset: int = _help("first seed inside the split (past the calibration demos')", 500)
+    episodes: int = _help("seeds per task", 20)
+    tie_episodes: float = _help(
+        "candidates within this many episodes per task of the best are tied", 1.0
+    )
+    workers: int = _help("collector worker processes (branching)", 2)
+    max_keyframes: int | None = _help("keyframes after which an episode is cut", None)
+    out: str = _help("where the episodes go (resumes what is there)", "outputs/online_check")
+    threads: int = _help("torch threads of the main process", 1)
 
 
 @dataclass

@@ -51,26 +51,26 @@ from uatorchrl.loggers import check_logger, make_logger
 
 __all__ = ["evaluate", "resolve"]
 
+SELECTOR_FILE_EXTRAS = (
+    "search_step",
+    "alpha",
+    "top_k",
+    "center",
+    "ties",
+    "beta",
+    "region_threshold",
+    "connectivity",
+    "tau_cm",
+    "search_size_cm",
+)
+"""selector.json ``chosen`` keys beyond tau/distance/selection/search size (``selector.*``)."""
+
 _SELECTOR_FILE_KEYS = {
     "tau": "tau",
     "distance": "distance",
     "selection": "method",
     "search_size": "search_size",
-    **{
-        k: k
-        for k in (
-            "search_step",
-            "alpha",
-            "top_k",
-            "center",
-            "ties",
-            "beta",
-            "region_threshold",
-            "connectivity",
-            "tau_cm",
-            "search_size_cm",
-        )
-    },
+    **{k: k for k in SELECTOR_FILE_EXTRAS},
 }
 """selector.json's ``chosen`` keys -> ``selector.*`` config keys."""
 
