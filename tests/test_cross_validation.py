@@ -437,6 +437,39 @@ def test_calibrate_writes_the_new_columns(
         assert [r["head"] for r in csv.DictReader(f)] == [*HEADS, "joint"]
 
 
+def test_calibrate_reports_other_temperatures_on_the_same_demos(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    # e.g. the nominal temperatures on demos recorded under a variation: NLL and ECE by hand
+    logits, target, ep = synthetic(6, 3, seed=10)
+    install_calibrate(monkeypatch, {"A": (logits, target, ep)})
+    nominal = tmp_path / "nominal.json"
+    TemperatureScaler(temperatures={"A": 2.0}).save(nominal)
+    out = tmp_path / "cal"
+    over = [f"out={out}", "folds=0", "bootstrap=200", f"compare_temperatures={nominal}"]
+    calibrate_mod.calibrate(load_config(CalibrateConfig, overrides=over))
+    rows = {r["head"]: r for r in json.loads((out / "calibration.json").read_text())}
+    for h in HEADS:
+        z = logits[h] / 2.0
+        flat = z.reshape(z.shape[0], -1) if h == "translation" else z
+        tgt = target[h].reshape(-1) if h == "translation" else target[h]
+        if h == "rotation":  # three independent axes: the NLL sums them
+            nll = -torch.log_softmax(z, -1).gather(-1, tgt[..., None]).squeeze(-1).sum(-1).mean()
+        else:
+            nll = -torch.log_softmax(flat, -1).gather(-1, tgt.reshape(-1, 1)).mean()
+        assert rows[h]["temperature_compared"] == 2.0
+        assert rows[h]["nll_compared"] == pytest.approx(float(nll), rel=1e-9), h
+    ece, lo, hi = bootstrap_ece(logits, target, "translation", ep, 200, seed=0, temperature=2.0)
+    tr = rows["translation"]
+    assert (tr["ece_compared"], tr["ece_compared_lo"], tr["ece_compared_hi"]) == pytest.approx(
+        (ece, lo, hi), abs=1e-9
+    )
+    assert "Compared with" in (out / "calibration.md").read_text()
+    with pytest.raises(ConfigError, match="has no temperature for \\['A'\\]"):
+        TemperatureScaler(temperatures={"B": 1.0}).save(nominal)
+        calibrate_mod.calibrate(load_config(CalibrateConfig, overrides=over))
+
+
 def test_calibrate_folds_and_bootstrap_off(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     install_calibrate(monkeypatch, {"A": separable_gripper_task(9)})
     out = tmp_path / "cal"

@@ -294,6 +294,9 @@ class CalibrateConfig:
         "episode-bootstrap resamples for the translation ECE's 95% interval; 0: off", 2000
     )
     batch: int = _help("keyframes per forward pass", 8)
+    compare_temperatures: str | None = _help(
+        "another temperatures.json (e.g. the nominal one) to report on these demos too", None
+    )
     out: str | None = _help("null: <checkpoint dir>/calibration", None)
     threads: int | None = _help("torch CPU threads", None)
 

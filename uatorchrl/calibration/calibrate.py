@@ -21,6 +21,12 @@ episode folds (``T`` fitted on the other folds; ``folds=0`` turns them off, ``nu
 ``ece_{before,after}_{lo,hi}`` (translation rows) bound the ECE with a 95 % percentile interval
 of an episode-level bootstrap (``bootstrap`` resamples, seed 0; ``bootstrap=0`` turns it off).
 
+``compare_temperatures=<temperatures.json>`` (e.g. the nominal temperatures, when these demos
+were recorded under a deployment variation) adds per row the other file's ``T`` and its NLL and
+ECE on these keyframes (``temperature_compared``, ``nll_compared``, ``ece_compared``, and for
+translation its bootstrap interval): the other ``T`` never saw these demos, so compare its NLL
+with the cross-validated ``cv_nll_shared`` / ``cv_nll_per_head``, not with the in-sample "after".
+
 Separable heads: a head whose own NLL-minimising ``T`` runs to the lower bound ``1e-4`` (every
 calibration prediction correct; typical of the gripper and collision heads on 75-125 keyframes)
 is flagged ``separable``. With ``per_head=true`` it gets the task's shared ``T`` instead of
@@ -92,6 +98,7 @@ def calibrate(cfg: CalibrateConfig) -> dict[str, Any]:
     actor, info = load_actor(cfg.checkpoint)
     tasks = list(cfg.tasks or info["tasks"])
     check_tasks(info["tasks"], tasks, cfg.checkpoint)
+    other = _compared(cfg.compare_temperatures, tasks)
     out = Path(cfg.out) if cfg.out else Path(cfg.checkpoint).parent / "calibration"
     out.mkdir(parents=True, exist_ok=True)
     scaler = TemperatureScaler(per_head=cfg.per_head)
@@ -134,6 +141,20 @@ def calibrate(cfg: CalibrateConfig) -> dict[str, Any]:
                     n_bins=cfg.bins,
                     temperature=t,
                 )
+        compared, compared_boot = None, None
+        if other is not None:
+            t_other = other.temperature(task)
+            compared = calibration_report(
+                {h: cache.logits[h] / _head_t(t_other, h) for h in HEADS},
+                cache.target,
+                HEADS,
+                n_bins=cfg.bins,
+            )
+            if cfg.bootstrap:
+                compared_boot = bootstrap_ece(
+                    cache.logits, cache.target, BOOTSTRAP_HEAD, ep_of, n_boot=cfg.bootstrap,
+                    seed=0, n_bins=cfg.bins, temperature=_head_t(t_other, BOOTSTRAP_HEAD),
+                )  # fmt: skip
         seconds = round(time.perf_counter() - t0, 2)
         for head in REPORT_HEADS:
             t_head = temps[head] if isinstance(temps, dict) and head in temps else temps
@@ -163,6 +184,18 @@ def calibrate(cfg: CalibrateConfig) -> dict[str, Any]:
                 b = boot.get(when) if head == BOOTSTRAP_HEAD else None
                 row[f"ece_{when}_lo"] = b[1] if b else None
                 row[f"ece_{when}_hi"] = b[2] if b else None
+            if compared is not None:
+                t_o = other.temperature(task)
+                row["temperature_compared"] = (
+                    _head_t(t_o, head)
+                    if head in HEADS
+                    else (t_o if not isinstance(t_o, dict) else "")
+                )
+                row["nll_compared"] = max(compared[head].nll, 0.0)
+                row["ece_compared"] = compared[head].ece
+                b = compared_boot if head == BOOTSTRAP_HEAD else None
+                row["ece_compared_lo"] = b[1] if b else None
+                row["ece_compared_hi"] = b[2] if b else None
             rows.append(row)
         for head in PLOT_HEADS:
             plot_reliability_diagram(
@@ -193,6 +226,26 @@ def calibrate(cfg: CalibrateConfig) -> dict[str, Any]:
     scaler.save(out / TEMPERATURES)
     _write_tables(rows, out, cfg)
     return {"rows": rows, "temperatures": out / TEMPERATURES, "out": out}
+
+
+def _compared(path: str | None, tasks: list[str]) -> TemperatureScaler | None:
+    """The temperatures to compare with, checked to cover the tasks."""
+    if path is None:
+        return None
+    if not Path(path).is_file():
+        raise ConfigError(f"compare_temperatures {path} not found; give a temperatures.json")
+    other = TemperatureScaler.load(path)
+    missing = [t for t in tasks if t not in other.tasks]
+    if missing:
+        raise ConfigError(
+            f"compare_temperatures {path} has no temperature for {missing}; compare with a file "
+            "that covers the tasks, or set tasks=[...]"
+        )
+    return other
+
+
+def _head_t(t: float | dict[str, float], head: str) -> float:
+    return t[head] if isinstance(t, dict) else t
 
 
 def _record_fit(
@@ -280,6 +333,24 @@ def _write_tables(rows: list[dict[str, Any]], out: Path, cfg: CalibrateConfig) -
                 else "informational here: the shared T is used for every head."
             ),
         ]
+    if "nll_compared" in rows[0]:
+        lines += [
+            "",
+            f"Compared with `{cfg.compare_temperatures}` applied to the same keyframes (it never "
+            "saw them: read its NLL against the CV columns):",
+            "",
+            "| task | head | T | NLL | ECE | ECE 95% CI |",
+            "|---|---|---:|---:|---:|---:|",
+        ]
+        for r in rows:
+            t = r["temperature_compared"]
+            lines.append(
+                f"| {r['task']} | {r['head']} | {t:.3f} | {r['nll_compared']:.3f} | "
+                f"{r['ece_compared']:.3f} | {_ci(r, 'compared')} |"
+                if isinstance(t, float)
+                else f"| {r['task']} | {r['head']} | — | {r['nll_compared']:.3f} | "
+                f"{r['ece_compared']:.3f} | {_ci(r, 'compared')} |"
+            )
     (out / "calibration.md").write_text("\n".join(lines) + "\n")
     (out / "calibration.json").write_text(json.dumps(rows, indent=1, default=str))
 
