@@ -20,6 +20,11 @@ when ``risk > threshold``
 Either way the accepted episodes are those the certificate speaks of, and an accepted episode
 executes exactly the actions the same policy without the module executes.
 
+The env reads the request from the tensordict it steps with, so the policy must run beside the
+env: a ``Collector``, the evaluation's ``MultiSyncCollector`` and Ray workers (each holds its
+env and a policy copy) pass it on; a ``ParallelEnv`` forwards only its action spec's keys to
+its workers and would drop it.
+
 Examples:
     >>> import torch
     >>> from tensordict import TensorDict
