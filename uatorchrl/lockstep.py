@@ -46,12 +46,12 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 
+from uatorchrl.envs.keyframe_env import HELP_KEY
 from uatorchrl.envs.study_env import ITEM_KEY, LEAD_KEY
 
 __all__ = ["LOCKSTEP_KEY", "BranchingPolicy", "LockstepPolicy", "agrees"]
 
 LOCKSTEP_KEY = "lockstep"
-HELP_KEY = "asked_for_help"  # uatorchrl.modules.help_request.HELP_KEY (tests check they match)
 _SHARED = ("observation", "task", "language_instruction", "logits", "voxel_grid", "keyframe")
 _OUTPUTS = (
     "action",

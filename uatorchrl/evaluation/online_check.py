@@ -46,7 +46,6 @@ from uatorchrl.evaluation.evaluate import SELECTOR_FILE_EXTRAS
 
 __all__ = ["candidate_settings", "choose_online", "online_check", "paper_rank", "top_candidates"]
 
-EPISODES_FILE = "episodes.jsonl"
 _SELECTOR_KEYS = ("search_size", *SELECTOR_FILE_EXTRAS)
 
 
@@ -139,7 +138,7 @@ def online_check(cfg) -> dict[str, Any]:
     from uatorchrl.checkpoint import load_actor
     from uatorchrl.data.splits import split_seeds
     from uatorchrl.evaluation import branching
-    from uatorchrl.evaluation.store import EpisodeLog, sha256_file
+    from uatorchrl.evaluation.store import EPISODES_FILE, EpisodeLog, read_episodes, sha256_file
     from uatorchrl.modules import TemperatureScaler
     from uatorchrl.policy import make_policy
 
@@ -183,21 +182,15 @@ def online_check(cfg) -> dict[str, Any]:
         )  # the settings, not the name: a re-ranked sweep reuses what still applies
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    log_path = out / EPISODES_FILE
     done: dict[tuple[str, str, int], dict[str, Any]] = {}
-    if log_path.is_file():
-        fp_of = {v: k for k, v in prints.items()}
-        for line in log_path.read_text().splitlines():
-            try:
-                r = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            if r.get("fingerprint") in fp_of and r.get("task") in tasks and r.get("seed") in seeds:
-                done[r["task"], fp_of[r["fingerprint"]], int(r["seed"])] = r
+    fp_of = {v: k for k, v in prints.items()}
+    for r in read_episodes(out):
+        if r.get("fingerprint") in fp_of and r.get("task") in tasks and r.get("seed") in seeds:
+            done[r["task"], fp_of[r["fingerprint"]], int(r["seed"])] = r
     pending = {(t, n): [s for s in seeds if (t, n, s) not in done] for t in tasks for n in policies}
     pending = {k: v for k, v in pending.items() if v}
     print(f"online check: {len(done)} episodes on record, {sum(map(len, pending.values()))} to run")
-    log = EpisodeLog(log_path)
+    log = EpisodeLog(out / EPISODES_FILE)
 
     def on_episode(name: str, res: dict[str, Any]) -> None:
         res = {k: v for k, v in res.items() if k != "keyframe_log"}

@@ -118,7 +118,12 @@ def summarise(run: dict[str, Any], rows: list[dict[str, Any]], out: Path) -> dic
                 "per_task": per_task,
             }
     abstention = abstention_summary(run, by)
-    distractors = distractor_summary(run, read_keyframes(out, current_rows(run, rows)))
+    # only a run with distractors logs their columns: no keyframe-log read after every block else
+    distractors = (
+        distractor_summary(run, read_keyframes(out, current_rows(run, rows)))
+        if (run.get("variation") or {}).get("distractors")
+        else {}
+    )
     result = {
         "config": dict(run),
         "machine": machine_info(),

@@ -372,6 +372,13 @@ def parse_variation(spec: str) -> tuple[str, float, str]:
     return name, magnitude, folder
 
 
+def _write_json(path: str | os.PathLike, doc: Mapping[str, Any]) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(doc, indent=1, allow_nan=False))
+    return path
+
+
 def study(cfg) -> dict[str, Any]:
     """``uatorchrl study``: write ``cfg.out`` (``study.json``) and ``gain_per_task.png`` beside it;
     with ``cfg.variations``, ``cfg.variations_out`` (``variations.json``) too.
@@ -396,9 +403,7 @@ def study(cfg) -> dict[str, Any]:
         n_boot=int(cfg.bootstrap),
         seed=int(cfg.seed),
     )
-    out = Path(cfg.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(doc, indent=1, allow_nan=False))
+    out = _write_json(cfg.out, doc)
     temps = None
     if cfg.temperatures:
         from uatorchrl.modules.temperature import TemperatureScaler
@@ -435,8 +440,5 @@ def study(cfg) -> dict[str, Any]:
             n_boot=int(cfg.bootstrap),
             seed=int(cfg.seed),
         )
-        vout = Path(cfg.variations_out)
-        vout.parent.mkdir(parents=True, exist_ok=True)
-        vout.write_text(json.dumps(var, indent=1, allow_nan=False))
-        doc = {**doc, "variations_file": str(vout)}
+        doc = {**doc, "variations_file": str(_write_json(cfg.variations_out, var))}
     return doc
