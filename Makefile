@@ -18,7 +18,8 @@ $(STAMP): pyproject.toml scripts/setup_vulkan.sh
 	touch $(STAMP)
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -q tests --doctest-modules uatorchrl
+	# two test processes (pytest-xdist), one file each at a time; tests/conftest.py orders the files
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder tests --doctest-modules uatorchrl
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

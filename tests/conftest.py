@@ -8,6 +8,8 @@ one through a fixture are marked here, from :data:`SIM_FIXTURES`.
 
 from __future__ import annotations
 
+from collections import Counter
+
 import pytest
 import torch
 
@@ -31,6 +33,17 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if SIM_FIXTURES & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.sim)
+    # `make test` runs the suite in two pytest-xdist processes with `--dist loadfile`: a file is
+    # the unit of work, handed to whichever process is free, in collection order. The files whose
+    # tests start worker processes (``workers``) take 20-80 s each on 2 cores and the rest of the
+    # suite is mostly single-threaded, so they go first, most such tests first: the other process
+    # then works through the short files meanwhile instead of one process finishing alone.
+    weight = Counter(_file(it) for it in items if it.get_closest_marker("workers"))
+    items.sort(key=lambda it: -weight[_file(it)])  # stable: the order inside a file is kept
+
+
+def _file(item) -> str:
+    return item.nodeid.split("::", 1)[0]
 
 
 @pytest.fixture(scope="session")

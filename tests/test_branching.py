@@ -257,6 +257,7 @@ def test_book_errors():
 
 # ---------------------------------------------------------------------- real episodes
 @pytest.mark.sim
+@pytest.mark.workers
 def test_branching_equals_each_strategy_alone_on_the_shipped_checkpoint(pickcube_env):
     # pickcube_env only keeps a renderer alive in this process: the first env of a process
     # costs ~26 CPU-seconds (its first render), a further one ~1 s while another is alive

@@ -40,6 +40,7 @@ def _frames(results):
 
 
 @pytest.mark.sim
+@pytest.mark.workers
 def test_episodes_are_identical_across_workers_order_and_reruns():
     torch.manual_seed(0)
     actor = VoxelActor.from_config(TINY)

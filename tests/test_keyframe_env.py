@@ -183,6 +183,7 @@ def test_errors_at_construction():
         ManiSkillKeyframeEnv("PickCube-v1", cameras=())
 
 
+@pytest.mark.workers
 def test_parallel_env_runs_one_episode():
     penv = ParallelEnv(2, functools.partial(make_keyframe_env, "PickCube-v1", keyframe_budget=2))
     try:

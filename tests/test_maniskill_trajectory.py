@@ -179,6 +179,7 @@ def test_import_keeps_faithful_episodes(imported, maniskill_file, env):
 
 
 @pytest.mark.sim
+@pytest.mark.workers
 def test_export_replays_in_maniskill(imported, env, tmp_path):
     root, _ = imported
     out = tmp_path / "ours.h5"

@@ -93,6 +93,7 @@ def expert_actions(pickcube_env):
 
 
 @pytest.mark.sim
+@pytest.mark.workers
 def test_ray_gives_the_local_per_seed_outcomes(cluster, expert_actions):
     k = len(expert_actions)
     policy = SeedScriptedPolicy({EXPERT: expert_actions}, unreachable=[UNREACHABLE])
@@ -124,6 +125,7 @@ def test_ray_gives_the_local_per_seed_outcomes(cluster, expert_actions):
 
 
 @pytest.mark.sim
+@pytest.mark.workers
 def test_a_killed_worker_raises_with_the_missing_seeds(cluster):
     seen = []
     with pytest.raises(EvaluationError, match="failed or was lost") as info:
@@ -143,6 +145,7 @@ def test_a_killed_worker_raises_with_the_missing_seeds(cluster):
 
 
 @pytest.mark.sim
+@pytest.mark.workers
 def test_a_policy_error_in_a_worker_raises(cluster):
     with pytest.raises(EvaluationError, match="RuntimeError: policy failure on seed 11") as info:
         run_episodes(
@@ -156,6 +159,7 @@ def test_a_policy_error_in_a_worker_raises(cluster):
 
 
 @pytest.mark.sim
+@pytest.mark.workers
 def test_an_env_that_cannot_be_built_remotely_raises(cluster):
     with pytest.raises(EvaluationError, match="could not start.*no_such_arg") as info:
         run_episodes(

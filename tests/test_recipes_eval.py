@@ -193,6 +193,7 @@ def test_evaluate_smoke_resume_and_errors(tiny_checkpoint, tmp_path, capsys):
 
 
 @pytest.mark.sim
+@pytest.mark.workers
 def test_evaluate_two_collector_workers(tiny_checkpoint, tmp_path):
     out = tmp_path / "ev2"
     args = [

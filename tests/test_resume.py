@@ -20,7 +20,7 @@ import pytest
 
 from uatorchrl.cli import run
 
-pytestmark = pytest.mark.sim
+pytestmark = [pytest.mark.sim, pytest.mark.workers]
 
 REPO = Path(__file__).resolve().parents[1]
 ARGS = [
