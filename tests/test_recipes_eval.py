@@ -250,6 +250,39 @@ def test_selector_file_and_explicit_overrides(tiny_checkpoint, tmp_path):
         resolved(base[:2] + ["strategies=[boltzmann]"])
 
 
+def test_the_selector_file_s_temperature_mode_must_match_the_temperatures(
+    tiny_checkpoint, tmp_path
+):
+    # the online check may choose a per-head candidate: evaluating it with shared temperatures
+    # (or the reverse) would deploy a setting nobody chose
+    tasks = [TASK, "PickCube-v1"]
+    shared, per_head = tmp_path / "shared.json", tmp_path / "per_head.json"
+    TemperatureScaler(temperatures={t: 2.0 for t in tasks}).save(shared)
+    heads = TemperatureScaler(per_head=True).heads
+    TemperatureScaler(
+        per_head=True, temperatures={t: dict.fromkeys(heads, 2.0) for t in tasks}
+    ).save(per_head)
+    sel = tmp_path / "selector.json"
+    chosen = {"tau": 2.0, "distance": "euclidean", "selection": "exact"}
+
+    def resolved(mode, temps):
+        sel.write_text(
+            json.dumps({"chosen": {**chosen, **({"temperature_mode": mode} if mode else {})}})
+        )
+        args = [f"checkpoint={tiny_checkpoint}", f"selector_file={sel}", f"temperatures={temps}"]
+        return resolve(load_config(EvaluateConfig, None, [*args, "strategies=[ua-calibrated]"]))
+
+    assert resolved("per_head", per_head)["temperatures"] == str(per_head)
+    assert resolved("shared", shared)["temperatures"] == str(shared)
+    assert resolved(None, per_head)["temperatures"] == str(per_head)  # an older file: no check
+    with pytest.raises(
+        ConfigError, match=r"per_head temperatures.*holds shared ones.*per_head=true"
+    ):
+        resolved("per_head", shared)
+    with pytest.raises(ConfigError, match="shared temperatures.*holds per_head ones"):
+        resolved("shared", per_head)
+
+
 def test_new_selector_settings_keep_old_fingerprints(tiny_checkpoint):
     import hashlib
 

@@ -189,6 +189,7 @@ def resolve(cfg: EvaluateConfig) -> dict[str, Any]:
             )
     selector = dataclasses.asdict(cfg.selector)
     explicit = set(getattr(cfg, "_overrides", ()))
+    temperature_mode = None  # what the selector file's winner was chosen with (shared/per_head)
     if cfg.selector_file:
         sel_path = Path(cfg.selector_file)
         if not sel_path.is_file():
@@ -197,6 +198,7 @@ def resolve(cfg: EvaluateConfig) -> dict[str, Any]:
                 "selector_file=null"
             )
         chosen = json.loads(sel_path.read_text()).get("chosen", {})
+        temperature_mode = chosen.get("temperature_mode")
         for file_key, key in _SELECTOR_FILE_KEYS.items():
             if (
                 file_key in chosen
@@ -232,6 +234,16 @@ def resolve(cfg: EvaluateConfig) -> dict[str, Any]:
             raise ConfigError(
                 f"{temps} has no temperature for {missing}; calibrate them with `uatorchrl "
                 f"calibrate checkpoint={ckpt_path} tasks=[{','.join(missing)}]`"
+            )
+        have = "per_head" if scaler.per_head else "shared"
+        if temperature_mode is not None and temperature_mode != have:
+            # the sweep and the online check chose the selector with these temperatures: the
+            # other kind would deploy a setting nobody chose
+            raise ConfigError(
+                f"{cfg.selector_file} chose its selector with {temperature_mode} temperatures "
+                f"(chosen.temperature_mode), but {temps} holds {have} ones: set temperatures=<the "
+                f"file of `uatorchrl calibrate checkpoint={ckpt_path}"
+                f"{' per_head=true' if temperature_mode == 'per_head' else ''}`>"
             )
         temps_sha = sha256_file(temps)
     abstain = None
