@@ -18,7 +18,9 @@ from uatorchrl.evaluation.study_report import (
     holm,
     parse_arm,
     parse_comparison,
+    parse_quality_point,
     parse_variation,
+    quality_document,
     study_document,
     variations_document,
 )
@@ -204,3 +206,63 @@ def test_variations_document(folders, tmp_path):
     assert json.loads(vout.read_text()) == doc
     with pytest.raises(ConfigError, match="not 'name@magnitude"):
         parse_variation("camera_shift=outputs/x")
+
+
+def test_quality_document_on_the_seeds_every_snapshot_ran(folders, tmp_path):
+    root, out = folders
+    # two snapshots on the first 20 seeds (their own checkpoints); the final policy's folder
+    # holds 40: its point must be taken on the 20 shared seeds only
+    first20 = SEEDS[:20]
+
+    def snap(name, sha, pg, pc, seed):
+        g, c = _draw(pg, seed), _draw(pc, seed + 1)
+        cut = {s: {t: {x: v[x] for x in first20} for t, v in d.items()} for s, d in
+               (("greedy", g), ("ua-calibrated", c))}  # fmt: skip
+        return _folder(tmp_path / name, cut, sha=sha, seeds=first20), cut
+
+    s1, o1 = snap("s1500", "11" * 32, [0.2, 0.3, 0.1], [0.4, 0.4, 0.3], 7)
+    s3, o3 = snap("s3000", "33" * 32, [0.4, 0.5, 0.2], [0.5, 0.5, 0.3], 9)
+    points = [
+        {"name": "final", "step": 6000, "folder": root / "main"},
+        {"name": "step1500", "step": 1500, "folder": s1},
+        {"name": "step3000", "step": 3000, "folder": s3},
+    ]
+    doc = quality_document(points, n_boot=300)
+    assert [p["step"] for p in doc["points"]] == [1500, 3000, 6000]  # sorted by step
+    assert doc["pairs_per_point"] == 3 * 20 and doc["tasks"] == TASKS
+    final_cut = {s: {t: {x: out[s][t][x] for x in first20} for t in TASKS}
+                 for s in ("greedy", "ua-calibrated")}  # fmt: skip
+    for p, o in zip(doc["points"], (o1, o3, final_cut)):
+        g = [np.mean([o["greedy"][t][x] for x in first20]) for t in TASKS]
+        c = [np.mean([o["ua-calibrated"][t][x] for x in first20]) for t in TASKS]
+        assert p["quality_points"] == pytest.approx(100 * np.mean(g))  # by hand
+        assert p["diff_points"] == pytest.approx(100 * (np.mean(c) - np.mean(g)))
+        assert p["quality_ci95"][0] <= p["quality_points"] <= p["quality_ci95"][1]
+        a_only = sum(o["ua-calibrated"][t][x] and not o["greedy"][t][x] for t in TASKS
+                     for x in first20)  # fmt: skip
+        b_only = sum(o["greedy"][t][x] and not o["ua-calibrated"][t][x] for t in TASKS
+                     for x in first20)  # fmt: skip
+        assert (p["a_only"], p["b_only"]) == (a_only, b_only)
+        assert p["p_mcnemar"] == pytest.approx(
+            binomtest(a_only, a_only + b_only).pvalue if a_only + b_only else 1.0
+        )
+    assert doc["points"][0]["checkpoint_sha256"] == "11" * 32
+    # the command writes quality.json and the figure
+    qout = tmp_path / "q" / "quality.json"
+    args = ["study", f"arms=[greedy={root / 'main'},ua-calibrated={root / 'main'}]",
+            "secondary=[]", f"out={tmp_path / 'study.json'}", "bootstrap=300",
+            f"quality=[step1500@1500={s1},step3000@3000={s3},final@6000={root / 'main'}]",
+            f"quality_out={qout}"]  # fmt: skip
+    assert main(args) == 0
+    assert json.loads(qout.read_text()) == doc
+    assert (qout.parent / "gain_vs_quality.png").stat().st_size > 10_000
+    # errors: the same checkpoint twice, no shared scene, a bad spec
+    with pytest.raises(ConfigError, match="same checkpoint"):
+        quality_document([{**points[1], "name": "x"}, points[1]], n_boot=10)
+    other = _folder(tmp_path / "other", {"greedy": {t: {7: True} for t in TASKS},
+                                         "ua-calibrated": {t: {7: False} for t in TASKS}},
+                    sha="77" * 32, seeds=[7])  # fmt: skip
+    with pytest.raises(ConfigError, match="share no"):
+        quality_document([points[1], {"name": "o", "step": 1, "folder": other}], n_boot=10)
+    with pytest.raises(ConfigError, match="not 'name@step"):
+        parse_quality_point("step1500@1.5=outputs/x")

@@ -450,6 +450,19 @@ class StudyConfig:
         factory=lambda: ["ua-calibrated vs greedy", "ua-uncalibrated vs greedy"],
     )
     variations_out: str = _help("where variations.json goes", "docs/results/variations.json")
+    quality: list[str] = _help(
+        'policy snapshots "name@step=<evaluate folder>" (both strategies of quality_comparison '
+        "in each; the final policy's study folder too): the gain against policy quality, on "
+        "the seeds every folder ran; empty: none",
+        factory=list,
+    )
+    quality_comparison: str = _help(
+        "the quality curve's comparison, \"a vs b\" (quality: b's success)",
+        "ua-calibrated vs greedy",
+    )
+    quality_out: str = _help(
+        "where quality.json goes (gain_vs_quality.png beside it)", "docs/results/quality.json"
+    )
     bootstrap: int = _help("paired-bootstrap resamples", 10000)
     seed: int = _help("bootstrap seed", 0)
     out: str = _help("where study.json goes (the figure beside it)", "docs/results/study.json")

@@ -10,7 +10,8 @@ difference (points) with a stratified paired-bootstrap 95 % interval
 discordant pairs, and for the secondary comparisons Holm's step-down adjusted p
 (:func:`holm`; the primary comparison is not in the family). Per task it keeps the paired
 difference, its bootstrap interval and McNemar's p. :func:`variations_document` does the same
-per deployment variation and magnitude.
+per deployment variation and magnitude, and :func:`quality_document` per policy snapshot (the
+gain against policy quality, on the scenes every snapshot ran).
 
 ``study.json``::
 
@@ -48,7 +49,10 @@ __all__ = [
     "parse_arm",
     "parse_comparison",
     "parse_variation",
+    "parse_quality_point",
     "plot_gain_per_task",
+    "plot_quality_curve",
+    "quality_document",
     "study_document",
     "variations_document",
 ]
@@ -294,6 +298,123 @@ def variations_document(
     return {"variations": out}
 
 
+def quality_document(
+    points: Sequence[Mapping[str, Any]],
+    *,
+    a: str = "ua-calibrated",
+    b: str = "greedy",
+    tasks: Sequence[str] | None = None,
+    n_boot: int = 10_000,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """``quality.json``: does the gain ``a - b`` shrink as the policy gets better?
+
+    Each point is one policy snapshot's evaluation folder holding both strategies. Every point
+    is measured on the same scenes: the ``(task, seed)`` pairs that *every* point ran with both
+    strategies (the final policy's study run covers the snapshots' seeds, so its point is taken
+    on those seeds too, not on all of its own). Policy quality is ``b``'s success there, the
+    equal-weight mean over tasks with a stratified bootstrap 95 % interval.
+
+    Args:
+        points: ``{"name", "step", "folder"}`` each (e.g. from :func:`parse_quality_point`).
+        a, b: the strategies compared in each folder.
+
+    Returns:
+        ``{"a", "b", "pairs_per_point", "tasks", "points": [{"name", "step",
+        "checkpoint_sha256", "quality_points", "quality_ci95", "diff_points", "ci95",
+        "p_mcnemar", "a_only", "b_only", "per_task": {task: {...}}}]}``, sorted by step.
+
+    Raises:
+        ConfigError: a folder without both strategies, two points of the same checkpoint, or
+            no scene that every point ran.
+    """
+    loaded = []
+    for pt in points:
+        arm_a, run = load_arm(pt["folder"], a)
+        arm_b, _ = load_arm(pt["folder"], b)
+        loaded.append((pt, run.get("checkpoint_sha256"), arm_a, arm_b))
+    shas = [sha for _, sha, _, _ in loaded]
+    if len(set(shas)) < len(shas):
+        raise ConfigError(
+            f"two quality points evaluate the same checkpoint ({shas}): one folder per snapshot"
+        )
+    common = None
+    for _, _, arm_a, arm_b in loaded:
+        keys = set(arm_a) & set(arm_b)
+        common = keys if common is None else common & keys
+    if tasks is not None:
+        common = {k for k in common or () if k[0] in tasks}
+    if not common:
+        raise ConfigError(
+            "the quality points share no (task, seed) that every folder ran with both "
+            f"{a} and {b}: evaluate every snapshot on the same seeds (split, seed_offset)"
+        )
+    ts = [t for t in dict.fromkeys(t for t, _ in sorted(common))]
+    out = []
+    for pt, sha, arm_a, arm_b in sorted(loaded, key=lambda x: x[0]["step"]):
+        sub_a = {k: arm_a[k] for k in common}
+        sub_b = {k: arm_b[k] for k in common}
+        comp = compare_arms(sub_a, sub_b, ts, n_boot=n_boot, seed=seed)
+        xb = {
+            t: np.array([int(sub_b[t, s]["success"]) for t2, s in sorted(common) if t2 == t])
+            for t in ts
+        }
+        quality = paired_bootstrap(
+            xb, {t: np.zeros_like(x) for t, x in xb.items()}, n_boot=n_boot, seed=seed
+        )  # b against zero: the bootstrap interval of b's equal-weight success
+        out.append(
+            {
+                "name": pt["name"],
+                "step": int(pt["step"]),
+                "folder": str(pt["folder"]),
+                "checkpoint_sha256": sha,
+                "quality_points": 100.0 * quality["difference"],
+                "quality_ci95": [100.0 * quality["ci_low"], 100.0 * quality["ci_high"]],
+                **{k: comp[k] for k in ("pairs", "diff_points", "ci95", "p_mcnemar")},
+                **{k: comp[k] for k in ("a_only", "b_only", "per_task")},
+            }
+        )
+    return {"a": a, "b": b, "pairs_per_point": len(common), "tasks": ts, "points": out}
+
+
+def plot_quality_curve(
+    doc: Mapping[str, Any], path: str | os.PathLike, *, footnote: str = ""
+) -> Path:
+    """The gain ``a - b`` (points, bootstrap 95 % bars) against policy quality (``b``'s success,
+    its interval as horizontal bars), one point per snapshot, labelled by its step."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pts = doc["points"]
+    x = np.array([p["quality_points"] for p in pts])
+    y = np.array([p["diff_points"] for p in pts])
+    xerr = np.abs(np.array([p["quality_ci95"] for p in pts]).T - x)
+    yerr = np.abs(np.array([p["ci95"] for p in pts]).T - y)
+    fig, ax = plt.subplots(figsize=(5.5, 4.2))
+    ax.errorbar(x, y, xerr=xerr, yerr=yerr, fmt="o-", capsize=3, color="#1f77b4")
+    for xi, yi, p in zip(x, y, pts):
+        ax.annotate(f"step {p['step']}", (xi, yi), fontsize=7, xytext=(4, 4),
+                    textcoords="offset points")  # fmt: skip
+    ax.axhline(0.0, color="#7f7f7f", lw=0.8)
+    ax.set_xlabel(f"policy quality: success of {doc['b']} (%)")
+    ax.set_ylabel(f"{doc['a']} - {doc['b']} (points)")
+    ax.set_title(
+        f"Gain against policy quality ({doc['pairs_per_point']} pairs per point, "
+        f"{len(doc['tasks'])} tasks)",
+        fontsize=10,
+    )
+    if footnote:
+        fig.text(0.01, 0.01, footnote, fontsize=6, color="#555555")
+    fig.tight_layout(rect=(0, 0.03, 1, 1))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def plot_gain_per_task(
     doc: Mapping[str, Any],
     path: str | os.PathLike,
@@ -358,18 +479,44 @@ def parse_variation(spec: str) -> tuple[str, float, str]:
     Raises:
         ConfigError: not of that form.
     """
-    head, sep, folder = spec.partition("=")
-    name, at, mag = head.partition("@")
-    try:
-        magnitude = float(mag)
-    except ValueError:
-        magnitude = math.nan
-    if not sep or not at or not name or not folder or math.isnan(magnitude):
+    parsed = _parse_at(spec)
+    if parsed is None:
         raise ConfigError(
             f"variation {spec!r} is not 'name@magnitude=<evaluate folder>', e.g. "
             "'distractors@1.0=outputs/var/distractors' or 'nominal@0=outputs/study'"
         )
-    return name, magnitude, folder
+    return parsed
+
+
+def parse_quality_point(spec: str) -> tuple[str, int, str]:
+    """``"name@step=folder"`` -> ``(name, step, folder)``: one policy snapshot's evaluation.
+
+    Examples:
+        >>> parse_quality_point("step1500@1500=outputs/quality/step1500")
+        ('step1500', 1500, 'outputs/quality/step1500')
+
+    Raises:
+        ConfigError: not of that form, or a step that is not a whole number.
+    """
+    parsed = _parse_at(spec)
+    if parsed is None or parsed[1] != int(parsed[1]):
+        raise ConfigError(
+            f"quality point {spec!r} is not 'name@step=<evaluate folder>', e.g. "
+            "'step1500@1500=outputs/quality/step1500' or 'final@6000=outputs/study'"
+        )
+    return parsed[0], int(parsed[1]), parsed[2]
+
+
+def _parse_at(spec: str) -> tuple[str, float, str] | None:
+    head, sep, folder = spec.partition("=")
+    name, at, num = head.partition("@")
+    try:
+        number = float(num)
+    except ValueError:
+        return None
+    if not sep or not at or not name or not folder or not math.isfinite(number):
+        return None
+    return name, number, folder
 
 
 def _write_json(path: str | os.PathLike, doc: Mapping[str, Any]) -> Path:
@@ -441,4 +588,18 @@ def study(cfg) -> dict[str, Any]:
             seed=int(cfg.seed),
         )
         doc = {**doc, "variations_file": str(_write_json(cfg.variations_out, var))}
+    if cfg.quality:
+        points = []
+        for spec in cfg.quality:
+            name, step, folder = parse_quality_point(spec)
+            points.append({"name": name, "step": step, "folder": folder})
+        a, b = parse_comparison(cfg.quality_comparison)
+        qdoc = quality_document(
+            points, a=a, b=b, tasks=cfg.tasks, n_boot=int(cfg.bootstrap), seed=int(cfg.seed)
+        )
+        qpath = _write_json(cfg.quality_out, qdoc)
+        from uatorchrl.machine import machine_summary
+
+        plot_quality_curve(qdoc, qpath.parent / "gain_vs_quality.png", footnote=machine_summary())
+        doc = {**doc, "quality_file": str(qpath)}
     return doc
