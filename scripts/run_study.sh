@@ -17,7 +17,8 @@
 #   study           greedy, ua-uncalibrated, ua-calibrated(+abstain) on 150 (or 200) test seeds
 #   released        the authors' released setting on the first 100 test seeds
 #   quality         the 25 % and 50 % snapshots, greedy and ua-calibrated, 30 test seeds
-#   report          docs/results/study.json, quality.json and their figures
+#   report          docs/results/study.json (secondary comparisons on the first 100 seeds per
+#                   task, as registered), quality.json and their figures
 #   failure         failure prediction on the study's test rollouts
 # Environment: CKPT, CAL, OUT (below), NICE (default 0), WORKERS (collector workers, default 2).
 set -euo pipefail
@@ -156,6 +157,7 @@ stage_report() {
   run "$U" study \
     "arms=[greedy=$OUT/study,ua-calibrated=$OUT/study,ua-uncalibrated=$OUT/study,released=$OUT/released:ua-calibrated]" \
     "secondary=[ua-uncalibrated vs greedy,released vs greedy,ua-calibrated vs ua-uncalibrated]" \
+    secondary_seeds=100 \
     temperatures="$(winner_temperatures)" "quality=[${quality}final@$STEPS=$OUT/study]" \
     out=docs/results/study.json quality_out=docs/results/quality.json
 }

@@ -137,6 +137,30 @@ def test_study_document_against_hand_counts(folders):
     assert [c["p_holm"] for c in family] == holm([c["p_mcnemar"] for c in family])
 
 
+def test_secondary_comparisons_on_the_first_seeds_only(folders):
+    # the plan: secondary comparisons on the first 100 seeds per task while the arms ran 150;
+    # here the first 10 of 40 (released ran 25): the primary keeps every shared seed
+    root, out = folders
+    arms = {s: (root / "main", s) for s in ("greedy", "ua-calibrated", "ua-uncalibrated")}
+    arms["released"] = (root / "released", "ua-calibrated")
+    doc = study_document(
+        arms, secondary=[("ua-uncalibrated", "greedy"), ("released", "greedy")], n_boot=300,
+        secondary_seeds=10,
+    )  # fmt: skip
+    comps = {(c["a"], c["b"]): c for c in doc["comparisons"]}
+    assert comps["ua-calibrated", "greedy"]["pairs"] == 3 * len(SEEDS)
+    assert "seeds_per_task" not in comps["ua-calibrated", "greedy"]
+    for a in ("ua-uncalibrated", "released"):
+        c = comps[a, "greedy"]
+        assert c["pairs"] == 3 * 10 and c["seeds_per_task"] == 10
+        diffs = [
+            100 * np.mean([out[a][t][x] - out["greedy"][t][x] for x in SEEDS[:10]]) for t in TASKS
+        ]  # by hand, on seeds 2,000,000-2,000,009
+        assert c["diff_points"] == pytest.approx(np.mean(diffs))
+    family = [comps["ua-uncalibrated", "greedy"], comps["released", "greedy"]]
+    assert [c["p_holm"] for c in family] == holm([c["p_mcnemar"] for c in family])
+
+
 def test_study_errors(folders, tmp_path):
     root, _ = folders
     with pytest.raises(ConfigError, match="not 'name=<evaluate folder>"):

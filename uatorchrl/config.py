@@ -438,6 +438,11 @@ class StudyConfig:
         'secondary comparisons "a vs b" (Holm-corrected together)',
         factory=lambda: ["ua-uncalibrated vs greedy", "ua-calibrated vs ua-uncalibrated"],
     )
+    secondary_seeds: int | None = _help(
+        "secondary comparisons on the first this many seeds per task both arms ran (the plan: "
+        "100); null: every shared seed",
+        None,
+    )
     tasks: list[str] | None = _help("null: every task an arm ran", None)
     temperatures: str | None = _help("temperatures.json for the gain-vs-log-T panel", None)
     variations: list[str] = _help(

@@ -200,19 +200,36 @@ def _comparisons(
     secondary: Sequence[tuple[str, str]],
     n_boot: int,
     seed: int,
+    secondary_seeds: int | None = None,
 ) -> list[dict[str, Any]]:
     unknown = sorted({x for pair in [*primary, *secondary] for x in pair} - set(arms))
     if unknown:
         raise ConfigError(f"comparisons name arms {unknown} that are not given; arms: {list(arms)}")
     out = []
     for role, pairs in (("primary", primary), ("secondary", secondary)):
+        cap = secondary_seeds if role == "secondary" else None
         for a, b in pairs:
-            c = compare_arms(arms[a], arms[b], tasks, n_boot=n_boot, seed=seed)
+            xa, xb = arms[a], arms[b]
+            if cap is not None:
+                xa, xb = _first_seeds(xa, xb, tasks, cap)
+            c = compare_arms(xa, xb, tasks, n_boot=n_boot, seed=seed)
             out.append({"a": a, "b": b, "role": role, **c, "p_holm": None})
+            if cap is not None:
+                out[-1]["seeds_per_task"] = cap
     family = [c for c in out if c["role"] == "secondary"]
     for c, p in zip(family, holm([c["p_mcnemar"] for c in family])):
         c["p_holm"] = p
     return out
+
+
+def _first_seeds(a: Arm, b: Arm, tasks: Sequence[str], n: int) -> tuple[Arm, Arm]:
+    """``a`` and ``b`` on the ``n`` smallest seeds per task that both ran (the plan's "first
+    100 seeds" of a secondary comparison, when the arms ran more)."""
+    keep = set()
+    for task in tasks:
+        shared = sorted({s for t, s in a if t == task} & {s for t, s in b if t == task})
+        keep.update((task, s) for s in shared[:n])
+    return {k: v for k, v in a.items() if k in keep}, {k: v for k, v in b.items() if k in keep}
 
 
 def study_document(
@@ -223,6 +240,7 @@ def study_document(
     tasks: Sequence[str] | None = None,
     n_boot: int = 10_000,
     seed: int = 0,
+    secondary_seeds: int | None = None,
 ) -> dict[str, Any]:
     """``study.json`` from evaluation folders (module docstring).
 
@@ -232,6 +250,8 @@ def study_document(
             secondary ones.
         tasks: the tasks reported (default: every task some arm ran, in first-seen order).
         n_boot, seed: the paired bootstrap.
+        secondary_seeds: the secondary comparisons use only the first (smallest) this many
+            seeds per task that both arms ran (their ``seeds_per_task``); None: every shared seed.
 
     Raises:
         ConfigError: a missing folder or strategy, arms of different checkpoints or splits, a
@@ -255,7 +275,9 @@ def study_document(
         "seeds": {"split": run.get("split"), "first": seeds[0], "count": len(seeds)},
         "arms": {n: {"folder": str(f), "strategy": s} for n, (f, s) in arms.items()},
         "tasks": _task_table(loaded, tasks),
-        "comparisons": _comparisons(loaded, tasks, primary, secondary, n_boot, seed),
+        "comparisons": _comparisons(
+            loaded, tasks, primary, secondary, n_boot, seed, secondary_seeds
+        ),
         "bootstrap": {"resamples": n_boot, "seed": seed, "stratified_by": "task"},
     }
 
@@ -546,6 +568,7 @@ def study(cfg) -> dict[str, Any]:
         arms,
         primary=[parse_comparison(c) for c in cfg.primary],
         secondary=[parse_comparison(c) for c in cfg.secondary],
+        secondary_seeds=cfg.secondary_seeds,
         tasks=cfg.tasks,
         n_boot=int(cfg.bootstrap),
         seed=int(cfg.seed),
