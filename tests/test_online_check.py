@@ -12,6 +12,7 @@ import torch
 from uatorchrl.cli import main
 from uatorchrl.config import OnlineCheckConfig, load_config
 from uatorchrl.data.splits import split_seeds
+from uatorchrl.envs.variations import get_variation
 from uatorchrl.errors import ConfigError
 from uatorchrl.evaluation import branching
 from uatorchrl.evaluation.online_check import choose_online, online_check, top_candidates
@@ -136,3 +137,26 @@ def test_online_check_errors(files, tmp_path, capsys):
         online_check(_cfg(files, tmp_path))
     assert main(["online-check", f"selector_file={files[2]}", "split=test"]) == 2
     assert "calibration-split seeds only" in capsys.readouterr().err
+
+
+def test_online_check_under_a_variation_runs_varied_envs_and_keeps_its_own_records(
+    files, tmp_path, monkeypatch
+):
+    calls, kwargs = [], []
+    fake = _fake_branching(calls)
+
+    def spy(pending, policies, **kw):
+        kwargs.append(kw.get("env_kwargs"))
+        return fake(pending, policies, **kw)
+
+    monkeypatch.setattr(branching, "run_branching", spy)
+    online_check(_cfg(files, tmp_path))  # nominal first, into the same out folder
+    ev = online_check(_cfg(files, tmp_path, "variation.preset=distractors"))
+    assert kwargs[0] is None  # the nominal env
+    assert kwargs[1] == {"variation": get_variation("distractors").to_dict()}
+    assert ev["variation"] == get_variation("distractors").to_dict()
+    assert calls[1] == calls[0]  # no nominal episode was taken for a varied one
+    ev = online_check(_cfg(files, tmp_path, "variation.preset=distractors"))
+    assert len(calls) == 2  # the varied episodes resume
+    with pytest.raises(ConfigError, match="variation"):
+        online_check(_cfg(files, tmp_path, "variation.preset=fog"))

@@ -415,6 +415,10 @@ class OnlineCheckConfig:
     )
     workers: int = _help("collector worker processes (branching)", 2)
     max_keyframes: int | None = _help("keyframes after which an episode is cut", None)
+    variation: VariationConfig = _help(
+        "the deployment variation to choose under (its calib seeds; off: the nominal env)",
+        factory=VariationConfig,
+    )
     out: str = _help("where the episodes go (resumes what is there)", "outputs/online_check")
     threads: int = _help("torch threads of the main process", 1)
 

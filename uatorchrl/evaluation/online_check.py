@@ -147,6 +147,13 @@ def online_check(cfg) -> dict[str, Any]:
             f"the online check runs on calibration-split seeds only, got split={cfg.split!r}: "
             "test seeds are never used for choosing"
         )
+    from uatorchrl.envs.variations import resolve_variation
+
+    try:  # an unknown preset fails before any episode
+        variation = resolve_variation(cfg.variation)
+    except (KeyError, ValueError, TypeError) as err:
+        raise ConfigError(f"variation: {err.args[0] if err.args else err}") from err
+    varied = variation.to_dict() if variation is not None else None
     sel_path = Path(cfg.selector_file)
     if not sel_path.is_file():
         raise ConfigError(f"selector file {sel_path} not found; run `uatorchrl sweep` first")
@@ -172,13 +179,15 @@ def online_check(cfg) -> dict[str, Any]:
     ckpt_sha = sha256_file(cfg.checkpoint)
     scalers = {m: TemperatureScaler.load(p) for m, p in temps.items() if p and Path(p).is_file()}
     policies = {"greedy": make_policy(actor, "greedy", scaler=scalers.get("shared"))}
-    prints = {"greedy": _fingerprint(ckpt_sha, "greedy", cfg.max_keyframes)}
+    # a variation is part of every fingerprint (only when set: nominal records stay valid)
+    vary = () if varied is None else (varied,)
+    prints = {"greedy": _fingerprint(ckpt_sha, "greedy", cfg.max_keyframes, *vary)}
     for name, c in cands.items():
         mode = c.get("temperature_mode") or "shared"
         kw = candidate_settings(c)
         policies[name] = make_policy(actor, "ua-calibrated", scaler=scalers[mode], **kw)
         prints[name] = _fingerprint(
-            ckpt_sha, sha256_file(temps[mode]), kw, cfg.max_keyframes
+            ckpt_sha, sha256_file(temps[mode]), kw, cfg.max_keyframes, *vary
         )  # the settings, not the name: a re-ranked sweep reuses what still applies
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -205,6 +214,7 @@ def online_check(cfg) -> dict[str, Any]:
                 policies,
                 workers=int(cfg.workers),
                 max_keyframes=cfg.max_keyframes,
+                env_kwargs=None if varied is None else {"variation": varied},
                 on_episode=on_episode,
             )
     finally:
@@ -217,6 +227,7 @@ def online_check(cfg) -> dict[str, Any]:
     evidence = {
         "split": "calib",
         "seeds": {"first": seeds[0], "count": len(seeds)},
+        "variation": varied,
         "tasks": tasks,
         "criterion": "mean success over tasks; ties within "
         f"{cfg.tie_episodes:g} episode(s) per task go to exact, shared T, smaller tau",
