@@ -19,7 +19,8 @@
 #   quality         the 25 % and 50 % snapshots, greedy and ua-calibrated, 30 test seeds
 #   report          docs/results/study.json (secondary comparisons on the first 100 seeds per
 #                   task, as registered), quality.json and their figures
-#   failure         failure prediction on the study's test rollouts
+#   test_demos      25 expert demos per task of the test split (held out: conformal coverage only)
+#   failure         failure prediction on the study's test rollouts, conformal voxel sets
 # Environment: CKPT, CAL, OUT (below), NICE (default 0), WORKERS (collector workers, default 2).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -162,12 +163,18 @@ stage_report() {
     out=docs/results/study.json quality_out=docs/results/quality.json
 }
 
+stage_test_demos() {
+  run "$U" demos "tasks=[all]" split=test episodes=25 progress=false
+}
+
 stage_failure() {
-  run "$U" failure calib="$OUT/calib" test="$OUT/study" out="$OUT/failure" selective_risk=max
+  run "$U" failure calib="$OUT/calib" test="$OUT/study" out="$OUT/failure" selective_risk=max \
+    conformal.checkpoint="$CKPT" conformal.temperatures="$(winner_temperatures)"
+  cp "$OUT/failure/uncertainty.json" docs/results/uncertainty.json
 }
 
 ALL=(policy calib_demos calibrate sweep online screen calib_rollouts failure_calib study released
-  quality report failure)
+  quality report test_demos failure)
 stages=("$@")
 [ ${#stages[@]} -gt 0 ] || stages=("${ALL[@]}")
 for s in "${stages[@]}"; do
