@@ -35,7 +35,7 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.sim)
     # `make test` runs the suite in two pytest-xdist processes with `--dist loadfile`: a file is
     # the unit of work, handed to whichever process is free, in collection order. The files whose
-    # tests start worker processes (``workers``) take 20-80 s each on 2 cores and the rest of the
+    # tests start worker processes (``workers``) take 20-160 s each on 2 cores and the rest of the
     # suite is mostly single-threaded, so they go first, most such tests first: the other process
     # then works through the short files meanwhile instead of one process finishing alone.
     weight = Counter(_file(it) for it in items if it.get_closest_marker("workers"))
