@@ -290,3 +290,39 @@ def test_quality_document_on_the_seeds_every_snapshot_ran(folders, tmp_path):
         quality_document([points[1], {"name": "o", "step": 1, "folder": other}], n_boot=10)
     with pytest.raises(ConfigError, match="not 'name@step"):
         parse_quality_point("step1500@1.5=outputs/x")
+
+
+def test_degradation_runs_of_greedy_alone_and_the_success_figure(folders, tmp_path):
+    root, out = folders
+    draws = {m: _draw([0.5 - 0.2 * m] * 3, 20 + int(10 * m)) for m in (0.5, 1.0)}
+    runs = {m: _folder(tmp_path / f"noise{m}", {"greedy": d}) for m, d in draws.items()}
+    entries = [
+        {
+            "name": "nominal",
+            "magnitude": 0.0,
+            "arms": {s: (root / "main", s) for s in ("greedy", "ua-calibrated")},
+        }
+    ]
+    entries += [{"name": "depth_noise", "magnitude": m, "arms": {"greedy": (f, "greedy")}}
+                for m, f in runs.items()]  # fmt: skip
+    doc = variations_document(entries, n_boot=300)
+    nominal, half, one = doc["variations"]
+    assert nominal["comparisons"] and half["comparisons"] == [] == one["comparisons"]
+    for v, o in ((nominal, out["greedy"]), (half, draws[0.5]), (one, draws[1.0])):
+        by_hand = 100 * np.mean([np.mean(list(o[t].values())) for t in TASKS])
+        avg = v["average"]["greedy"]
+        assert avg["success_points"] == pytest.approx(by_hand)
+        assert avg["ci95"][0] <= avg["success_points"] <= avg["ci95"][1]
+    assert nominal["average"]["ua-calibrated"]["success_points"] == pytest.approx(
+        100 * np.mean([np.mean(list(out["ua-calibrated"][t].values())) for t in TASKS])
+    )
+    # through the command: a greedy-only folder is taken as such, and the figure is written
+    vout = tmp_path / "v" / "variations.json"
+    args = ["study", f"arms=[greedy={root / 'main'},ua-calibrated={root / 'main'}]",
+            "secondary=[]", f"out={tmp_path / 'study.json'}", "bootstrap=300",
+            f"variations=[nominal@0={root / 'main'},depth_noise@0.5={runs[0.5]},"
+            f"depth_noise@1={runs[1.0]}]", "variation_comparisons=[ua-calibrated vs greedy]",
+            f"variations_out={vout}"]  # fmt: skip
+    assert main(args) == 0
+    assert json.loads(vout.read_text()) == doc
+    assert (vout.parent / "success_vs_magnitude.png").stat().st_size > 10_000

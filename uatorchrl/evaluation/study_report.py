@@ -52,6 +52,7 @@ __all__ = [
     "parse_quality_point",
     "plot_gain_per_task",
     "plot_quality_curve",
+    "plot_variations",
     "quality_document",
     "study_document",
     "variations_document",
@@ -193,6 +194,21 @@ def _task_table(arms: Mapping[str, Arm], tasks: Sequence[str]) -> dict[str, Any]
     return out
 
 
+def _mean_success(
+    arm: Arm, tasks: Sequence[str], *, n_boot: int, seed: int
+) -> tuple[float, list[float]]:
+    """The equal-weight mean success over ``tasks`` (points) and its stratified bootstrap 95 %
+    interval (each task's seeds resampled, then the tasks averaged)."""
+    x = {
+        t: np.array([int(r["success"]) for (t2, _), r in sorted(arm.items()) if t2 == t])
+        for t in tasks
+    }
+    x = {t: v for t, v in x.items() if v.size}
+    boot = paired_bootstrap(x, {t: np.zeros_like(v) for t, v in x.items()}, n_boot=n_boot,
+                            seed=seed)  # fmt: skip  # against zero: the mean itself
+    return 100.0 * boot["difference"], [100.0 * boot["ci_low"], 100.0 * boot["ci_high"]]
+
+
 def _comparisons(
     arms: Mapping[str, Arm],
     tasks: Sequence[str],
@@ -295,12 +311,15 @@ def variations_document(
 
     Args:
         entries: ``{"name", "magnitude", "arms": {name: (folder, strategy)}}`` each; the name
-            ``"nominal"`` with magnitude 0 for the unvaried env.
+            ``"nominal"`` with magnitude 0 for the unvaried env. An entry may hold only some of
+            the compared strategies (a degradation run of greedy alone): a comparison is made
+            where both of its arms are there.
 
     Returns:
         ``{"variations": [{"name", "magnitude", "tasks": {task: {arm: {"episodes",
-        "successes"}}}, "comparisons": [{"a", "b", "pairs", "diff_points", "ci95",
-        "p_mcnemar"}]}]}``.
+        "successes"}}}, "average": {arm: {"success_points", "ci95"}}, "comparisons": [{"a",
+        "b", "pairs", "diff_points", "ci95", "p_mcnemar"}]}]}``; ``average`` is the
+        equal-weight mean over tasks with a stratified bootstrap 95 % interval.
     """
     out = []
     for e in entries:
@@ -310,14 +329,61 @@ def variations_document(
             t: {n: {k: v for k, v in c.items() if k != "wilson95"} for n, c in row.items()}
             for t, row in _task_table(loaded, ts).items()
         }
+        average = {}
+        for n, arm in loaded.items():
+            mean, ci = _mean_success(arm, ts, n_boot=n_boot, seed=seed)
+            average[n] = {"success_points": mean, "ci95": ci}
+        here = [(a, b) for a, b in comparisons if a in loaded and b in loaded]
         comps = [
             {k: v for k, v in c.items() if k not in ("role", "p_holm")}
-            for c in _comparisons(loaded, ts, comparisons, (), n_boot, seed)
+            for c in _comparisons(loaded, ts, here, (), n_boot, seed)
         ]
         out.append(
-            {"name": e["name"], "magnitude": e["magnitude"], "tasks": table, "comparisons": comps}
-        )
+            {"name": e["name"], "magnitude": e["magnitude"], "tasks": table, "average": average,
+             "comparisons": comps}
+        )  # fmt: skip
     return {"variations": out}
+
+
+def plot_variations(doc: Mapping[str, Any], path: str | os.PathLike, *, footnote: str = "") -> Path:
+    """Success against variation magnitude: one panel per variation, one line per strategy
+    (equal-weight mean over tasks, bootstrap 95 % bars); the nominal run, if given, at 0."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    entries = doc["variations"]
+    nominal = [e for e in entries if e["name"] == "nominal"]
+    names = list(dict.fromkeys(e["name"] for e in entries if e["name"] != "nominal"))
+    if not names:
+        raise ValueError("no varied entry to plot (only nominal)")
+    fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 3.8), squeeze=False)
+    colours = {"greedy": "#7f7f7f", "ua-uncalibrated": "#1f77b4", "ua-calibrated": "#d62728"}
+    for ax, name in zip(axes[0], names):
+        pts = sorted(nominal + [e for e in entries if e["name"] == name],
+                     key=lambda e: e["magnitude"])  # fmt: skip
+        for strategy in dict.fromkeys(s for e in pts for s in e["average"]):
+            row = [
+                (e["magnitude"], e["average"][strategy]) for e in pts if strategy in e["average"]
+            ]
+            x = np.array([m for m, _ in row])
+            y = np.array([a["success_points"] for _, a in row])
+            err = np.abs(np.array([a["ci95"] for _, a in row]).T - y)
+            ax.errorbar(x, y, yerr=err, fmt="o-", capsize=3, label=strategy,
+                        color=colours.get(strategy))  # fmt: skip
+        ax.set_title(name, fontsize=10)
+        ax.set_xlabel("magnitude (0: nominal)")
+        ax.set_ylabel("success, tasks weighted equally (%)")
+        ax.legend(frameon=False, fontsize=7)
+    if footnote:
+        fig.text(0.01, 0.01, footnote, fontsize=6, color="#555555")
+    fig.tight_layout(rect=(0, 0.04, 1, 1))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
 
 
 def quality_document(
@@ -377,21 +443,15 @@ def quality_document(
         sub_a = {k: arm_a[k] for k in common}
         sub_b = {k: arm_b[k] for k in common}
         comp = compare_arms(sub_a, sub_b, ts, n_boot=n_boot, seed=seed)
-        xb = {
-            t: np.array([int(sub_b[t, s]["success"]) for t2, s in sorted(common) if t2 == t])
-            for t in ts
-        }
-        quality = paired_bootstrap(
-            xb, {t: np.zeros_like(x) for t, x in xb.items()}, n_boot=n_boot, seed=seed
-        )  # b against zero: the bootstrap interval of b's equal-weight success
+        quality, quality_ci = _mean_success(sub_b, ts, n_boot=n_boot, seed=seed)
         out.append(
             {
                 "name": pt["name"],
                 "step": int(pt["step"]),
                 "folder": str(pt["folder"]),
                 "checkpoint_sha256": sha,
-                "quality_points": 100.0 * quality["difference"],
-                "quality_ci95": [100.0 * quality["ci_low"], 100.0 * quality["ci_high"]],
+                "quality_points": quality,
+                "quality_ci95": quality_ci,
                 **{k: comp[k] for k in ("pairs", "diff_points", "ci95", "p_mcnemar")},
                 **{k: comp[k] for k in ("a_only", "b_only", "per_task")},
             }
@@ -541,6 +601,13 @@ def _parse_at(spec: str) -> tuple[str, float, str] | None:
     return name, number, folder
 
 
+def _strategies_of(folder: str | os.PathLike) -> list[str]:
+    path = Path(folder) / RUN_FILE
+    if not path.is_file():
+        raise ConfigError(f"{folder} holds no {RUN_FILE}: give a `uatorchrl evaluate` out folder")
+    return list(json.loads(path.read_text())["config"].get("strategies", []))
+
+
 def _write_json(path: str | os.PathLike, doc: Mapping[str, Any]) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -600,8 +667,15 @@ def study(cfg) -> dict[str, Any]:
         entries = []
         for spec in cfg.variations:
             name, magnitude, folder = parse_variation(spec)
+            ran = _strategies_of(folder)  # a degradation run may hold greedy alone
+            here = [s for s in names if s in ran]
+            if not here:
+                raise ConfigError(
+                    f"{folder} ran {ran}, none of the compared strategies {names}: check "
+                    "variation_comparisons"
+                )
             entries.append(
-                {"name": name, "magnitude": magnitude, "arms": {s: (folder, s) for s in names}}
+                {"name": name, "magnitude": magnitude, "arms": {s: (folder, s) for s in here}}
             )
         var = variations_document(
             entries,
@@ -610,7 +684,13 @@ def study(cfg) -> dict[str, Any]:
             n_boot=int(cfg.bootstrap),
             seed=int(cfg.seed),
         )
-        doc = {**doc, "variations_file": str(_write_json(cfg.variations_out, var))}
+        vpath = _write_json(cfg.variations_out, var)
+        if any(e["name"] != "nominal" for e in var["variations"]):
+            from uatorchrl.machine import machine_summary
+
+            plot_variations(var, vpath.parent / "success_vs_magnitude.png",
+                            footnote=machine_summary())  # fmt: skip
+        doc = {**doc, "variations_file": str(vpath)}
     if cfg.quality:
         points = []
         for spec in cfg.quality:
