@@ -21,6 +21,15 @@
 #                   task, as registered), quality.json and their figures
 #   test_demos      25 expert demos per task of the test split (held out: conformal coverage only)
 #   failure         failure prediction on the study's test rollouts, conformal voxel sets
+# The second study (docs/study-plan.md, "deployment under change"), after the first:
+#   var_experts      the experts on 20 seeds of every task under each preset (the task rule)
+#   var_degradation  greedy on the first 30 test seeds under each preset at m = 0.5, 1, 2
+#   var_choose       the second variation: the preset (not distractors) that hurts greedy most
+#   var_calib_demos, var_calibrate, var_sweep, var_online   choosing on the variation's calib data
+#   var_study        greedy, ua-uncalibrated, ua-calibrated on 100 varied test seeds per task
+#   var_report       docs/results/variations.json and success_vs_magnitude.png
+# The var_* stages from var_calib_demos on take VARIATION (default distractors); run them again
+# with VARIATION=$(cat outputs/ten_task/variations/second_variation) if var_choose names one.
 # Environment: CKPT, CAL, OUT (below), NICE (default 0), WORKERS (collector workers, default 2).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -36,6 +45,10 @@ MANIFEST=checkpoints/ten_task/demos_manifest.json
 STEPS=6000
 SNAPSHOTS=(1500 3000)
 POOL=(collector.branching=true "collector.workers=$WORKERS" progress=false)
+VARIATION=${VARIATION:-distractors}
+PRESETS=(distractors camera_shift stale_calibration depth_noise)
+MAGNITUDES=(0.5 1 2)
+VAR_OUT=$OUT/variations
 
 run() {
   echo "+ $*" >&2
@@ -173,13 +186,120 @@ stage_failure() {
   cp "$OUT/failure/uncertainty.json" docs/results/uncertainty.json
 }
 
+# The tasks of a variation: kept by the screen, and at least 10 of 20 varied expert episodes
+# that succeed and replay (the plan's expert rule).
+var_tasks() {
+  py "import json,sys; kept=sys.argv[2].strip('[]').split(',')
+rows=[r for r in json.load(open(sys.argv[1])) if r['variation'] == sys.argv[3]]
+assert rows, f'no expert rows for {sys.argv[3]}: run the var_experts stage'
+ok={r['task'] for r in rows if r['replay_success'] >= 10}
+print('[' + ','.join(t for t in kept if t in ok) + ']')" \
+    "$VAR_OUT/experts.json" "$(kept_tasks)" "$1"
+}
+
+# A variation's winner temperatures (as winner_temperatures, in its own calibration folder).
+var_temperatures() {
+  CAL="$CAL/$VARIATION" winner_temperatures
+}
+
+stage_var_experts() {
+  mkdir -p "$VAR_OUT"
+  [ -f "$VAR_OUT/experts.json" ] || run "$BIN/python" scripts/variation_experts.py --tasks all \
+    --variations "${PRESETS[@]}" --seeds 20 --json "$VAR_OUT/experts.json"
+}
+
+stage_var_degradation() {
+  local p m
+  for p in "${PRESETS[@]}"; do
+    for m in "${MAGNITUDES[@]}"; do
+      run "$U" evaluate checkpoint="$CKPT" selector_file=null temperatures="$(winner_temperatures)" \
+        "tasks=$(var_tasks "$p")" "strategies=[greedy]" episodes=30 variation.preset="$p" \
+        variation.magnitude="$m" "${POOL[@]}" out="$VAR_OUT/degradation/$p@$m"
+    done
+  done
+}
+
+stage_var_choose() {
+  # the largest drop of greedy's equal-weight mean success at m = 1 against the screen's
+  # nominal greedy on the same 30 seeds (greedy's episodes alone: no ua episode is read)
+  py "import json,sys
+def mean(path, tasks=None):
+    r = json.load(open(path))['per_task']
+    tasks = tasks or list(r)
+    return sum(r[t]['greedy']['success'] for t in tasks) / len(tasks), tasks
+drops = {}
+for p in sys.argv[3:]:
+    varied, tasks = mean(f'{sys.argv[1]}/degradation/{p}@1/results.json')
+    drops[p] = mean(sys.argv[2], tasks)[0] - varied
+worst = max(drops, key=drops.get)
+print(json.dumps(drops))
+open(f'{sys.argv[1]}/second_variation', 'w').write('' if worst == 'distractors' else worst)
+print('second variation:', 'none (distractors hurt most)' if worst == 'distractors' else worst)" \
+    "$VAR_OUT" "$OUT/screen/results.json" "${PRESETS[@]}"
+}
+
+stage_var_calib_demos() {
+  run "$U" demos "tasks=$(var_tasks "$VARIATION")" split=calib episodes=25 \
+    variation.preset="$VARIATION" out="data/demos_$VARIATION" progress=false
+}
+
+stage_var_calibrate() {
+  local c="$CAL/$VARIATION"
+  [ -f "$c/temperatures.json" ] || run "$U" calibrate checkpoint="$CKPT" demos="data/demos_$VARIATION" \
+    "tasks=$(var_tasks "$VARIATION")" compare_temperatures="$CAL/temperatures.json" out="$c"
+  [ -f "$c/per_head/temperatures.json" ] || run "$U" calibrate checkpoint="$CKPT" per_head=true \
+    demos="data/demos_$VARIATION" "tasks=$(var_tasks "$VARIATION")" out="$c/per_head"
+}
+
+stage_var_sweep() {
+  local c="$CAL/$VARIATION"
+  [ -f "$c/selector.json" ] || run "$U" sweep checkpoint="$CKPT" demos="data/demos_$VARIATION" \
+    "tasks=$(var_tasks "$VARIATION")" "taus=[1.5,2,3,5]" "search_sizes=[10,20]" "betas=[0.3,0.5]" \
+    "region_thresholds=[0.05]" released=true "temperature_modes=[shared,per_head]" \
+    out="$c/selector.json"
+}
+
+stage_var_online() {
+  local c="$CAL/$VARIATION"
+  run "$U" online-check checkpoint="$CKPT" selector_file="$c/selector.json" \
+    temperatures="$c/temperatures.json" per_head_temperatures="$c/per_head/temperatures.json" \
+    "tasks=$(var_tasks "$VARIATION")" variation.preset="$VARIATION" workers="$WORKERS" \
+    out="$VAR_OUT/$VARIATION/online_check"
+}
+
+stage_var_study() {
+  run "$U" evaluate checkpoint="$CKPT" selector_file="$CAL/$VARIATION/selector.json" \
+    temperatures="$(var_temperatures)" "tasks=$(var_tasks "$VARIATION")" episodes=100 \
+    "strategies=[greedy,ua-uncalibrated,ua-calibrated]" variation.preset="$VARIATION" \
+    "${POOL[@]}" out="$VAR_OUT/$VARIATION/study"
+}
+
+stage_var_report() {
+  # the studied variations' own runs at m = 1 (their first 30 seeds are the degradation's)
+  local specs="nominal@0=$OUT/study," p m
+  for p in "${PRESETS[@]}"; do
+    for m in "${MAGNITUDES[@]}"; do
+      if [ "$m" = 1 ] && [ -d "$VAR_OUT/$p/study" ]; then
+        specs+="$p@1=$VAR_OUT/$p/study,"
+      else
+        specs+="$p@$m=$VAR_OUT/degradation/$p@$m,"
+      fi
+    done
+  done
+  run "$U" study "arms=[greedy=$OUT/study,ua-calibrated=$OUT/study]" "secondary=[]" \
+    out="$VAR_OUT/nominal_study.json" "variations=[${specs%,}]" \
+    "variation_comparisons=[ua-calibrated vs greedy,ua-uncalibrated vs greedy,ua-calibrated vs ua-uncalibrated]" \
+    variations_out=docs/results/variations.json
+}
+
 ALL=(policy calib_demos calibrate sweep online screen calib_rollouts failure_calib study released
   quality report test_demos failure)
 stages=("$@")
 [ ${#stages[@]} -gt 0 ] || stages=("${ALL[@]}")
 for s in "${stages[@]}"; do
   if ! declare -F "stage_$s" >/dev/null; then
-    echo "unknown stage '$s'; stages: ${ALL[*]}" >&2
+    echo "unknown stage '$s'; stages: ${ALL[*]}; var_experts var_degradation var_choose" \
+      "var_calib_demos var_calibrate var_sweep var_online var_study var_report" >&2
     exit 2
   fi
 done
