@@ -204,8 +204,8 @@ def _mean_success(
         for t in tasks
     }
     x = {t: v for t, v in x.items() if v.size}
-    boot = paired_bootstrap(x, {t: np.zeros_like(v) for t, v in x.items()}, n_boot=n_boot,
-                            seed=seed)  # fmt: skip  # against zero: the mean itself
+    zero = {t: np.zeros_like(v) for t, v in x.items()}  # a - 0: the bootstrap of the mean itself
+    boot = paired_bootstrap(x, zero, n_boot=n_boot, seed=seed)
     return 100.0 * boot["difference"], [100.0 * boot["ci_low"], 100.0 * boot["ci_high"]]
 
 
@@ -437,7 +437,7 @@ def quality_document(
             "the quality points share no (task, seed) that every folder ran with both "
             f"{a} and {b}: evaluate every snapshot on the same seeds (split, seed_offset)"
         )
-    ts = [t for t in dict.fromkeys(t for t, _ in sorted(common))]
+    ts = list(dict.fromkeys(t for t, _ in sorted(common)))
     out = []
     for pt, sha, arm_a, arm_b in sorted(loaded, key=lambda x: x[0]["step"]):
         sub_a = {k: arm_a[k] for k in common}
