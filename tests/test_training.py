@@ -362,11 +362,37 @@ def test_a_resumed_run_keeps_its_held_out_episodes(demo_root):
     from uatorchrl.trainer import load_keyframes
 
     cfg = _cfg(demo_root, "unused")
-    _, _, fresh, _ = load_keyframes(cfg, [TASK])
+    _, _, fresh, _, _ = load_keyframes(cfg, [TASK])
     seeds = sorted(int(s) for s in load_demos(demo_root, TASK, SPLIT)["episode_seed"].unique())
     other = [s for s in seeds if s not in fresh[TASK]]
     assert len(seeds) == 2 and len(other) == 1
-    train_kf, val_kf, held, _ = load_keyframes(cfg, [TASK], {TASK: other + [123_456_789]})
+    train_kf, val_kf, held, _, val_tasks = load_keyframes(
+        cfg, [TASK], {TASK: other + [123_456_789]}
+    )
+    assert val_tasks == [TASK] * val_kf.batch_size[0]
     assert held == {TASK: other}
     assert set(val_kf["episode_seed"].flatten().tolist()) == set(other)
     assert not set(train_kf["episode_seed"].flatten().tolist()) & set(other)
+
+
+def test_validation_per_task_is_each_task_s_own_validation(demo_root, tmp_path):
+    from uatorchrl.checkpoint import load_actor
+    from uatorchrl.trainer import load_keyframes, model_config, validate
+
+    out = tmp_path / "run"
+    cfg = _cfg(demo_root, out, "steps=1")
+    train(cfg)  # its validation is logged per task too
+    assert (out / "logs" / "scalars" / "val_task" / TASK / "translation_acc.csv").exists()
+    actor, _ = load_actor(out / "policy.pt")
+    model_cfg = model_config(cfg)
+    vox = Voxelizer(model_cfg.voxels)
+    kf = load_keyframes(cfg, [TASK])[0]  # the training keyframes: more of them than held out
+    n = kf.batch_size[0]
+    labels = ["A" if i % 3 else "B" for i in range(n)]  # two made-up tasks, interleaved
+    got = validate(actor, kf, vox, model_cfg, cfg, labels)
+    for t in ("A", "B"):
+        idx = torch.tensor([i for i, x in enumerate(labels) if x == t])
+        assert got["per_task"][t] == pytest.approx(validate(actor, kf[idx], vox, model_cfg, cfg))
+    plain = validate(actor, kf, vox, model_cfg, cfg)  # the mean over tasks is the plain mean
+    assert "per_task" not in plain
+    assert {k: got[k] for k in plain} == pytest.approx(plain, rel=1e-5)

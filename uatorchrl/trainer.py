@@ -88,7 +88,8 @@ def snapshot_steps(fractions: list[float], steps: int) -> list[int]:
 def load_keyframes(
     cfg: TrainConfig, tasks: list[str], held_out: dict[str, list[int]] | None = None
 ):
-    """(train keyframes, val keyframes, held-out seeds, instructions) over all tasks.
+    """(train keyframes, val keyframes, held-out seeds, instructions, each val keyframe's task)
+    over all tasks.
 
     ``held_out``: a resumed run's held-out seeds (its checkpoint's). They stay held out, so an
     episode validated on before is never trained on after (recorded demos can differ in a few
@@ -105,11 +106,15 @@ def load_keyframes(
         for t in held:
             if t in held_out:
                 held[t] = [int(x) for x in held_out[t] if int(x) in set(seeds[t])]
-    train, val = [], []
+    train, val, val_tasks = [], [], []
     for t, d in per_task.items():
         ep = d["episode_seed"].flatten().tolist()
         for i, s in enumerate(ep):
-            (val if int(s) in held[t] else train).append(d[i])
+            if int(s) in held[t]:
+                val.append(d[i])
+                val_tasks.append(t)
+            else:
+                train.append(d[i])
     if not train:
         raise ConfigError(
             f"no training keyframes in {cfg.demos} for tasks {tasks}: every episode is held "
@@ -117,7 +122,7 @@ def load_keyframes(
         )
     stack = LazyStackedTensorDict.lazy_stack
     instructions = sorted({s for d in per_task.values() for s in instructions_of(d)})
-    return stack(train, 0), (stack(val, 0) if val else None), held, instructions
+    return stack(train, 0), (stack(val, 0) if val else None), held, instructions, val_tasks
 
 
 def _batches(td, size: int):
@@ -126,24 +131,59 @@ def _batches(td, size: int):
 
 
 @torch.no_grad()
-def validate(actor, val, voxelizer, model_cfg: VoxelActorConfig, cfg: TrainConfig) -> dict:
-    """Mean held-out loss and :func:`~uatorchrl.training.head_metrics` (weighted by batch size)."""
+def validate(
+    actor,
+    val,
+    voxelizer,
+    model_cfg: VoxelActorConfig,
+    cfg: TrainConfig,
+    task_of: list[str] | None = None,
+) -> dict:
+    """Mean held-out loss and :func:`~uatorchrl.training.head_metrics` (weighted by batch size).
+
+    With ``task_of`` (each val keyframe's task, as :func:`load_keyframes` returns it) the
+    batches are formed within a task, and ``"per_task"`` holds the same metrics per task (the
+    overall ones are their keyframe-weighted mean): a task the model has not learnt shows there
+    even when the mean over tasks falls.
+    """
     actor.eval()
-    sums: dict[str, float] = {}
-    n = 0
-    for kb in _batches(val, cfg.batch):
-        td, labels = prepare_batch(kb, voxelizer, model_cfg, augment=False, device=cfg.device)
-        with torch.autocast(torch.device(cfg.device).type, torch.bfloat16, enabled=cfg.bf16):
-            out = actor(td)
-        loss, _ = bc_loss(out, labels)
-        m = head_metrics(out, labels, td["observation", "scene_bounds"], model_cfg.voxels)
-        m["loss"] = loss.item()
-        b = kb.batch_size[0]
-        for k, v in m.items():
-            sums[k] = sums.get(k, 0.0) + v * b
-        n += b
+    groups: dict[str, list[int]] = {}
+    for i, t in enumerate(task_of or ["*"] * val.batch_size[0]):
+        groups.setdefault(t, []).append(i)
+    sums: dict[str, dict[str, float]] = {}
+    counts: dict[str, int] = {}
+    for task, idx in groups.items():
+        part = val if len(groups) == 1 else val[torch.tensor(idx)]
+        for kb in _batches(part, cfg.batch):
+            td, labels = prepare_batch(kb, voxelizer, model_cfg, augment=False, device=cfg.device)
+            with torch.autocast(torch.device(cfg.device).type, torch.bfloat16, enabled=cfg.bf16):
+                out = actor(td)
+            loss, _ = bc_loss(out, labels)
+            m = head_metrics(out, labels, td["observation", "scene_bounds"], model_cfg.voxels)
+            m["loss"] = loss.item()
+            b = kb.batch_size[0]
+            acc = sums.setdefault(task, {})
+            for k, v in m.items():
+                acc[k] = acc.get(k, 0.0) + v * b
+            counts[task] = counts.get(task, 0) + b
     actor.train()
-    return {k: v / n for k, v in sums.items()}
+    n = sum(counts.values())
+    keys = next(iter(sums.values()))
+    result: dict[str, Any] = {k: sum(sums[t][k] for t in sums) / n for k in keys}
+    if task_of is not None:
+        result["per_task"] = {t: {k: v / counts[t] for k, v in sums[t].items()} for t in sums}
+    return result
+
+
+def _log_validation(logger, metrics: dict, step: int) -> None:
+    """``val/<metric>`` for the mean over tasks, ``val_task/<task>/<metric>`` per task."""
+    for k, v in metrics.items():
+        if k == "per_task":
+            for task, per in v.items():
+                for kk, vv in per.items():
+                    logger.log_scalar(f"val_task/{task}/{kk}", vv, step)
+        else:
+            logger.log_scalar(f"val/{k}", v, step)
 
 
 def train(cfg: TrainConfig) -> dict[str, Any]:
@@ -181,7 +221,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     logger = make_logger(cfg.logger, out)  # a missing logger package fails before any work
     out.mkdir(parents=True, exist_ok=True)
 
-    train_kf, val_kf, held, instructions = load_keyframes(
+    train_kf, val_kf, held, instructions, val_tasks = load_keyframes(
         cfg, tasks, ckpt.get("held_out") if ckpt is not None else None
     )
     if ckpt is not None:
@@ -283,7 +323,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     voxelizer = Voxelizer(model_cfg.voxels).to(cfg.device)
     n_train = train_kf.batch_size[0]
     dev_type = torch.device(cfg.device).type
-    val_metrics: dict[str, float] = {}
+    val_metrics: dict[str, Any] = {}
     exported: list[Path] = []
     bar = tqdm(total=cfg.steps, initial=step, disable=not cfg.progress, desc="train")
     deadline = None if cfg.time_limit_minutes is None else t_start + 60 * cfg.time_limit_minutes
@@ -292,9 +332,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         if deadline is not None and time.perf_counter() >= deadline:
             # out of time: validate and checkpoint here; resume=true continues the same run
             if val_kf is not None:
-                val_metrics = validate(actor, val_kf, voxelizer, model_cfg, cfg)
-                for k, v in val_metrics.items():
-                    logger.log_scalar(f"val/{k}", v, step)
+                val_metrics = validate(actor, val_kf, voxelizer, model_cfg, cfg, val_tasks)
+                _log_validation(logger, val_metrics, step)
             save()
             break
         idx = torch.randint(n_train, (cfg.batch,), generator=gen)
@@ -327,9 +366,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                 logger.log_scalar(f"train/loss_{head}", v.item(), step)
         is_snapshot = step in snaps and step < cfg.steps
         if val_kf is not None and (step % cfg.val_every == 0 or step == cfg.steps or is_snapshot):
-            val_metrics = validate(actor, val_kf, voxelizer, model_cfg, cfg)
-            for k, v in val_metrics.items():
-                logger.log_scalar(f"val/{k}", v, step)
+            val_metrics = validate(actor, val_kf, voxelizer, model_cfg, cfg, val_tasks)
+            _log_validation(logger, val_metrics, step)
         if is_snapshot:
             exported.append(export(out / f"policy_step{step}.pt"))
         if step % cfg.checkpoint_every == 0 or step == cfg.steps or is_snapshot:
