@@ -383,6 +383,7 @@ def test_validation_per_task_is_each_task_s_own_validation(demo_root, tmp_path):
     cfg = _cfg(demo_root, out, "steps=1")
     train(cfg)  # its validation is logged per task too
     assert (out / "logs" / "scalars" / "val_task" / TASK / "translation_acc.csv").exists()
+    assert f"val_task/{TASK}/translation_error_cm" in read_scalars(out)  # drawn per task
     actor, _ = load_actor(out / "policy.pt")
     model_cfg = model_config(cfg)
     vox = Voxelizer(model_cfg.voxels)

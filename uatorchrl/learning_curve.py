@@ -28,17 +28,18 @@ __all__ = ["plot_learning_curve", "read_scalars"]
 
 
 def read_scalars(out: str | os.PathLike) -> dict[str, list[tuple[int, float]]]:
-    """The run's logged scalars, ``{"train/loss": [(step, value), ...], ...}``, one value per
-    step (a resumed run may have logged a step twice; the later value wins)."""
+    """The run's logged scalars, ``{"train/loss": [(step, value), ...], ...}`` (per-task ones as
+    ``"val_task/<task>/<metric>"``), one value per step (a resumed run may have logged a step
+    twice; the later value wins)."""
     root = Path(out) / "logs" / "scalars"
     series: dict[str, list[tuple[int, float]]] = {}
-    for path in sorted(root.glob("*/*.csv")):
+    for path in sorted(root.rglob("*.csv")):
         by_step: dict[int, float] = {}
         for line in path.read_text().splitlines():
             parts = line.split(",")
             if len(parts) == 2:
                 by_step[int(float(parts[0]))] = float(parts[1])
-        series[f"{path.parent.name}/{path.stem}"] = sorted(by_step.items())
+        series[path.relative_to(root).with_suffix("").as_posix()] = sorted(by_step.items())
     return series
 
 
@@ -76,8 +77,15 @@ def plot_learning_curve(out: str | os.PathLike, title: str = "") -> Path:
     axes[0].set(xlabel="step", ylabel="loss (sum of head CEs)", title="loss")
     axes[0].legend(frameon=False)
     if "val/translation_error_cm" in s:
-        axes[1].plot(*zip(*s["val/translation_error_cm"]), "o-", color="#2ca02c")
+        axes[1].plot(*zip(*s["val/translation_error_cm"]), "o-", color="#2ca02c", label="all tasks")
+    per_task = sorted(
+        k for k in s if k.startswith("val_task/") and k.endswith("/translation_error_cm")
+    )
+    for key in per_task:  # thin, so that a task the mean hides shows
+        axes[1].plot(*zip(*s[key]), ".-", lw=0.7, ms=3, label=key.split("/")[1].replace("-v1", ""))
     axes[1].set(xlabel="step", ylabel="cm", title="held-out translation error")
+    if per_task:
+        axes[1].legend(frameon=False, fontsize=6, ncol=2)
     for key, label in [
         ("val/translation_acc", "translation (exact voxel)"),
         ("val/rotation_axis_acc", "rotation (per axis)"),
