@@ -83,6 +83,10 @@ print('[' + ','.join(kept) + ']')" "$OUT/screen/results.json"
 }
 
 stage_policy() {
+  if [ ! -f "$RUN/checkpoint.pt" ]; then
+    echo "$RUN/checkpoint.pt not found: resume the run first (scripts/resume_ten_task.sh)" >&2
+    exit 1
+  fi
   py "import sys, torch
 step = torch.load(sys.argv[1], map_location='cpu', weights_only=False)['step']
 sys.exit(f'{sys.argv[1]} is at step {step} of {sys.argv[2]}: finish training first '
