@@ -120,10 +120,7 @@ def load_arm(folder: str | os.PathLike, strategy: str) -> tuple[Arm, dict[str, A
         ConfigError: no ``run.json``, or no episode of that strategy.
     """
     folder = Path(folder)
-    path = folder / RUN_FILE
-    if not path.is_file():
-        raise ConfigError(f"{folder} holds no {RUN_FILE}: give a `uatorchrl evaluate` out folder")
-    run = json.loads(path.read_text())["config"]
+    run = _run_config(folder)
     if strategy not in run.get("strategies", []):
         raise ConfigError(
             f"{folder} ran the strategies {run.get('strategies')}, not {strategy!r}: name the "
@@ -345,13 +342,32 @@ def variations_document(
     return {"variations": out}
 
 
-def plot_variations(doc: Mapping[str, Any], path: str | os.PathLike, *, footnote: str = "") -> Path:
-    """Success against variation magnitude: one panel per variation, one line per strategy
-    (equal-weight mean over tasks, bootstrap 95 % bars); the nominal run, if given, at 0."""
+def _pyplot():
+    """matplotlib's pyplot on the file-only Agg backend (no display on a CI machine)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save_figure(fig, path: str | os.PathLike, footnote: str, *, bottom: float) -> Path:
+    """Write ``fig`` to ``path`` (parents created) with ``footnote`` (the machine) at its foot."""
+    if footnote:
+        fig.text(0.01, 0.01, footnote, fontsize=6, color="#555555")
+    fig.tight_layout(rect=(0, bottom, 1, 1))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    _pyplot().close(fig)
+    return path
+
+
+def plot_variations(doc: Mapping[str, Any], path: str | os.PathLike, *, footnote: str = "") -> Path:
+    """Success against variation magnitude: one panel per variation, one line per strategy
+    (equal-weight mean over tasks, bootstrap 95 % bars); the nominal run, if given, at 0."""
+    plt = _pyplot()
 
     entries = doc["variations"]
     nominal = [e for e in entries if e["name"] == "nominal"]
@@ -376,14 +392,7 @@ def plot_variations(doc: Mapping[str, Any], path: str | os.PathLike, *, footnote
         ax.set_xlabel("magnitude (0: nominal)")
         ax.set_ylabel("success, tasks weighted equally (%)")
         ax.legend(frameon=False, fontsize=7)
-    if footnote:
-        fig.text(0.01, 0.01, footnote, fontsize=6, color="#555555")
-    fig.tight_layout(rect=(0, 0.04, 1, 1))
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save_figure(fig, path, footnote, bottom=0.04)
 
 
 def quality_document(
@@ -464,10 +473,7 @@ def plot_quality_curve(
 ) -> Path:
     """The gain ``a - b`` (points, bootstrap 95 % bars) against policy quality (``b``'s success,
     its interval as horizontal bars), one point per snapshot, labelled by its step."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     pts = doc["points"]
     x = np.array([p["quality_points"] for p in pts])
@@ -487,14 +493,7 @@ def plot_quality_curve(
         f"{len(doc['tasks'])} tasks)",
         fontsize=10,
     )
-    if footnote:
-        fig.text(0.01, 0.01, footnote, fontsize=6, color="#555555")
-    fig.tight_layout(rect=(0, 0.03, 1, 1))
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save_figure(fig, path, footnote, bottom=0.03)
 
 
 def plot_gain_per_task(
@@ -508,10 +507,7 @@ def plot_gain_per_task(
 ) -> Path:
     """The gain ``a - b`` per task (points, bootstrap 95 % bars) against ``b``'s success, and
     (with ``temperatures``) against log T: one PNG with one or two panels."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     comp = next((c for c in doc["comparisons"] if (c["a"], c["b"]) == (a, b)), None)
     if comp is None:
@@ -541,14 +537,7 @@ def plot_gain_per_task(
         ax.set_xlabel(label)
         ax.set_ylabel(f"{a} - {b} (points)")
     fig.suptitle(f"Gain per task ({comp['pairs']} pairs)", fontsize=10)
-    if footnote:
-        fig.text(0.01, 0.01, footnote, fontsize=6, color="#555555")
-    fig.tight_layout(rect=(0, 0.03, 1, 1))
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save_figure(fig, path, footnote, bottom=0.03)
 
 
 def parse_variation(spec: str) -> tuple[str, float, str]:
@@ -601,11 +590,12 @@ def _parse_at(spec: str) -> tuple[str, float, str] | None:
     return name, number, folder
 
 
-def _strategies_of(folder: str | os.PathLike) -> list[str]:
+def _run_config(folder: str | os.PathLike) -> dict[str, Any]:
+    """An evaluation folder's settings (its ``run.json`` ``config``)."""
     path = Path(folder) / RUN_FILE
     if not path.is_file():
         raise ConfigError(f"{folder} holds no {RUN_FILE}: give a `uatorchrl evaluate` out folder")
-    return list(json.loads(path.read_text())["config"].get("strategies", []))
+    return json.loads(path.read_text())["config"]
 
 
 def _write_json(path: str | os.PathLike, doc: Mapping[str, Any]) -> Path:
@@ -667,7 +657,7 @@ def study(cfg) -> dict[str, Any]:
         entries = []
         for spec in cfg.variations:
             name, magnitude, folder = parse_variation(spec)
-            ran = _strategies_of(folder)  # a degradation run may hold greedy alone
+            ran = _run_config(folder).get("strategies", [])  # degradation: greedy alone
             here = [s for s in names if s in ran]
             if not here:
                 raise ConfigError(
