@@ -344,6 +344,65 @@ def test_cosine_schedule_hand_values():
     assert learning_rate(50, 2.0, "constant", 4, 104) == 2.0
 
 
+def _lr_rows(out: Path) -> list[tuple[int, float]]:
+    rows = (out / "logs" / "scalars" / "train" / "lr.csv").read_text().splitlines()
+    return [(int(a), float(b)) for a, b in (r.split(",") for r in rows if r)]
+
+
+def test_a_finished_cosine_run_extends_by_a_warm_restart(demo_root, tmp_path):
+    out = tmp_path / "cos"
+    cosine = ("lr_schedule=cosine", "lr=0.004", "warmup=1")
+    train(_cfg(demo_root, out, "steps=3", *cosine))
+    # mid-run the schedule is fixed: a changed steps would make the rate jump
+    mid = tmp_path / "mid"
+    train(_cfg(demo_root, mid, "steps=4", "time_limit_minutes=0", *cosine))
+    with pytest.raises(CheckpointError, match=r"at step 0 of a schedule with steps=4"):
+        train(_cfg(demo_root, mid, "steps=8", "resume=true", *cosine))
+    with pytest.raises(CheckpointError, match="set steps above 3"):
+        train(_cfg(demo_root, out, "steps=3", "resume=true", "lr_schedule=cosine", "lr=0.002"))
+
+    res = train(
+        _cfg(demo_root, out, "steps=7", "resume=true", "lr_schedule=cosine", "lr=0.002", "warmup=2")
+    )
+    assert res["step"] == 7
+    # hand values: cycle 1 warms up in 1 step to 0.004, then a cosine over 2 steps (0.004,
+    # 0.002); cycle 2 restarts at step 3: 2 warm-up steps to 0.002, a cosine over its last 2
+    hand = [0.004, 0.004, 0.002, 0.001, 0.002, 0.002, 0.001]
+    steps, rates = zip(*_lr_rows(out))
+    assert steps == (1, 2, 3, 4, 5, 6, 7)
+    assert rates == pytest.approx(hand, abs=1e-12)
+    # the first cycle's end is kept as a snapshot, with the weights the run had at step 3
+    snap = torch.load(out / "policy_step3.pt", weights_only=False)
+    assert [p.name for p in res["snapshots"]] == ["policy_step3.pt"]
+    assert snap["metadata"]["steps"] == 3
+    assert [c["end"] for c in snap["metadata"]["lr_cycles"]] == [3, 7]
+    first = tmp_path / "first"
+    train(_cfg(demo_root, first, "steps=3", *cosine))
+    ref = torch.load(first / "checkpoint.pt", weights_only=False)["model"]
+    for k, v in ref.items():
+        torch.testing.assert_close(snap["model"][k], v, msg=k)
+    ckpt = torch.load(out / "checkpoint.pt", weights_only=False)
+    assert [(c["start"], c["end"], c["lr"]) for c in ckpt["lr_cycles"]] == [
+        (0, 3, 0.004),
+        (3, 7, 0.002),
+    ]
+    # resuming the extended run with its own settings is a plain resume
+    assert (
+        train(
+            _cfg(
+                demo_root,
+                out,
+                "steps=7",
+                "resume=true",
+                "lr_schedule=cosine",
+                "lr=0.002",
+                "warmup=2",
+            )
+        )["step"]
+        == 7
+    )
+
+
 def test_time_limit_stops_checkpointed_and_resumes(demo_root, tmp_path):
     out = tmp_path / "limited"
     res = train(_cfg(demo_root, out, "steps=4", "time_limit_minutes=0"))

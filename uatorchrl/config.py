@@ -248,7 +248,9 @@ class TrainConfig:
     tasks: list[str] = _help('task names, or ["all"]', factory=lambda: ["PickCube-v1"])
     split: str = _help("demo split to train on", "train")
     model: ModelConfig = _help("the voxel actor", factory=ModelConfig)
-    steps: int = _help("total optimisation steps", 1000)
+    steps: int = _help(
+        "total optimisation steps (a finished run resumed with more: a warm restart)", 1000
+    )
     batch: int = _help("keyframes per step", 8)
     lr: float = _help("peak learning rate (Adam)", 5e-4)
     weight_decay: float = _help("Adam weight decay", 0.0)

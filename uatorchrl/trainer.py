@@ -7,7 +7,9 @@ of the heads' cross-entropies, :func:`~uatorchrl.training.bc_loss`) and SE(3) au
 Scalars go to a torchrl logger (:func:`uatorchrl.loggers.make_logger`) under ``<out>/logs``;
 ``<out>/checkpoint.pt`` (model, optimizer, step, configs, vocabulary, RNG states, logger state)
 is written atomically every ``checkpoint_every`` steps and at the end, and ``resume=true``
-continues from it exactly (3 + 2 steps give the same weights as 5). At the end the actor alone
+continues from it exactly (3 + 2 steps give the same weights as 5); a finished cosine run
+resumed with more ``steps`` is extended by a warm restart (a new warm-up and cosine cycle,
+:func:`~uatorchrl.training.lr_cycle_rate`). At the end the actor alone
 is exported to ``<out>/policy.pt`` (:func:`~uatorchrl.checkpoint.export_policy`); ``snapshots``
 also exports ``<out>/policy_step<N>.pt`` along the way (a quality curve).
 
@@ -53,7 +55,7 @@ from uatorchrl.training import (
     bc_loss,
     head_metrics,
     instructions_of,
-    learning_rate,
+    lr_cycle_rate,
     prepare_batch,
     split_episodes,
 )
@@ -186,6 +188,57 @@ def _log_validation(logger, metrics: dict, step: int) -> None:
             logger.log_scalar(f"val/{k}", v, step)
 
 
+def _lr_cycles(ckpt: dict[str, Any] | None, cfg: TrainConfig) -> tuple[list[dict], bool]:
+    """The run's learning-rate cycles (:func:`~uatorchrl.training.lr_cycle_rate`) and whether
+    this call starts a new one.
+
+    A resumed run keeps its schedule: a cosine run's ``steps``, ``lr`` and ``warmup`` (a
+    constant run's ``lr``) cannot change before it has finished, since its learning rate would
+    jump. A finished run resumed with more ``steps`` is extended by a warm restart: a new
+    cycle from its last step to ``steps``, with this call's ``lr``, ``lr_schedule`` and
+    ``warmup``.
+
+    Raises:
+        CheckpointError: the schedule changes mid-run, or ``steps`` does not exceed the step of
+            a finished run whose schedule changes.
+    """
+    now = {"lr": cfg.lr, "schedule": cfg.lr_schedule, "warmup": cfg.warmup}
+    if ckpt is None:
+        return [{"start": 0, "end": cfg.steps, **now}], False
+    step = int(ckpt["step"])
+    args = ckpt.get("args", {})
+    cycles = [dict(c) for c in ckpt.get("lr_cycles", [])] or [
+        {
+            "start": 0,
+            "end": int(args.get("steps", cfg.steps)),
+            "lr": args.get("lr", cfg.lr),
+            "schedule": args.get("lr_schedule", cfg.lr_schedule),
+            "warmup": args.get("warmup", cfg.warmup),
+        }
+    ]
+    last = cycles[-1]
+    same_rate = last["lr"] == cfg.lr and last["schedule"] == cfg.lr_schedule
+    if same_rate and cfg.lr_schedule == "constant":
+        last["end"] = cfg.steps  # a constant rate has no end to keep
+        return cycles, False
+    if same_rate and (last["end"], last["warmup"]) == (cfg.steps, cfg.warmup):
+        return cycles, False
+    was = f"steps={last['end']} lr={last['lr']} lr_schedule={last['schedule']} warmup={last['warmup']}"
+    if step < last["end"]:
+        raise CheckpointError(
+            f"the run in {cfg.out} is at step {step} of a schedule with {was}; changing it "
+            f"mid-run would make the learning rate jump: resume with those settings, and once "
+            f"it has finished, resume with more steps to extend it by a warm restart"
+        )
+    if cfg.steps <= step:
+        raise CheckpointError(
+            f"the run in {cfg.out} has finished at step {step} ({was}); to extend it by a warm "
+            f"restart set steps above {step}"
+        )
+    cycles.append({"start": step, "end": cfg.steps, **now})
+    return cycles, True
+
+
 def train(cfg: TrainConfig) -> dict[str, Any]:
     """Run (or resume) the training run a config describes.
 
@@ -218,6 +271,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                 f"{ckpt_path} exists; set resume=true to continue it or choose another out="
             )
         ckpt = load_training_checkpoint(ckpt_path, model_cfg, tasks)
+    cycles, extending = _lr_cycles(ckpt, cfg)
     logger = make_logger(cfg.logger, out)  # a missing logger package fails before any work
     out.mkdir(parents=True, exist_ok=True)
 
@@ -288,6 +342,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                 },
                 "logger": logger.state_dict(),
                 "logger_type": cfg.logger,
+                "lr_cycles": cycles,
             },
             ckpt_path,
         )
@@ -304,6 +359,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                 "lr": cfg.lr,
                 "lr_schedule": cfg.lr_schedule,
                 "warmup": cfg.warmup,
+                "lr_cycles": cycles,
                 "bf16": cfg.bf16,
                 "augment": cfg.augment,
                 "demos": str(cfg.demos),
@@ -327,6 +383,11 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     exported: list[Path] = []
     bar = tqdm(total=cfg.steps, initial=step, disable=not cfg.progress, desc="train")
     deadline = None if cfg.time_limit_minutes is None else t_start + 60 * cfg.time_limit_minutes
+    if extending:
+        # the finished run's end is a point of the quality curve: keep it before the restart
+        if val_kf is not None:
+            val_metrics = validate(actor, val_kf, voxelizer, model_cfg, cfg, val_tasks)
+        exported.append(export(out / f"policy_step{step}.pt"))
     actor.train()
     while step < cfg.steps:
         if deadline is not None and time.perf_counter() >= deadline:
@@ -348,7 +409,7 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         with torch.autocast(dev_type, torch.bfloat16, enabled=cfg.bf16):
             outputs = actor(td)
         loss, parts = bc_loss(outputs, labels)
-        lr = learning_rate(step, cfg.lr, cfg.lr_schedule, cfg.warmup, cfg.steps)
+        lr = lr_cycle_rate(step, cycles)
         for group in opt.param_groups:
             group["lr"] = lr
         if not math.isfinite(loss.item()):
