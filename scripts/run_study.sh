@@ -30,20 +30,23 @@
 #   var_report       docs/results/variations.json and success_vs_magnitude.png
 # The var_* stages from var_calib_demos on take VARIATION (default distractors); run them again
 # with VARIATION=$(cat outputs/ten_task/variations/second_variation) if var_choose names one.
-# Environment: CKPT, CAL, OUT (below), NICE (default 0), WORKERS (collector workers, default 2).
+# Environment: CKPT, CAL, OUT, RESULTS (below), NICE (default 0), WORKERS (collector workers,
+# default 2); RUN, STEPS and SNAPSHOTS (the training run, its final step and its snapshots' steps);
+# BIN (the virtual environment's bin folder; tests/test_run_study.py points it at a stand-in).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-BIN=.venv/bin
+BIN=${BIN:-.venv/bin}
 U="$BIN/uatorchrl"
-RUN=runs/ten_task
+RUN=${RUN:-runs/ten_task}
 CKPT=${CKPT:-checkpoints/ten_task/policy.pt}
 CAL=${CAL:-checkpoints/ten_task/calibration}
 OUT=${OUT:-outputs/ten_task}
+RESULTS=${RESULTS:-docs/results}
 NICE=${NICE:-0}
 WORKERS=${WORKERS:-2}
 MANIFEST=checkpoints/ten_task/demos_manifest.json
-STEPS=6000
-SNAPSHOTS=(1500 3000)
+STEPS=${STEPS:-6000}
+read -r -a SNAPSHOTS <<<"${SNAPSHOTS:-1500 3000}"
 POOL=(collector.branching=true "collector.workers=$WORKERS" progress=false)
 VARIATION=${VARIATION:-distractors}
 PRESETS=(distractors camera_shift stale_calibration depth_noise)
@@ -177,7 +180,7 @@ stage_report() {
     "secondary=[ua-uncalibrated vs greedy,released vs greedy,ua-calibrated vs ua-uncalibrated]" \
     secondary_seeds=100 \
     temperatures="$(winner_temperatures)" "quality=[${quality}final@$STEPS=$OUT/study]" \
-    out=docs/results/study.json quality_out=docs/results/quality.json
+    out="$RESULTS/study.json" quality_out="$RESULTS/quality.json"
 }
 
 stage_test_demos() {
@@ -187,7 +190,7 @@ stage_test_demos() {
 stage_failure() {
   run "$U" failure calib="$OUT/calib" test="$OUT/study" out="$OUT/failure" selective_risk=max \
     conformal.checkpoint="$CKPT" conformal.temperatures="$(winner_temperatures)"
-  cp "$OUT/failure/uncertainty.json" docs/results/uncertainty.json
+  cp "$OUT/failure/uncertainty.json" "$RESULTS/uncertainty.json"
 }
 
 # The tasks of a variation: kept by the screen, and at least 10 of 20 varied expert episodes
@@ -293,7 +296,7 @@ stage_var_report() {
   run "$U" study "arms=[greedy=$OUT/study,ua-calibrated=$OUT/study]" "secondary=[]" \
     out="$VAR_OUT/nominal_study.json" "variations=[${specs%,}]" \
     "variation_comparisons=[ua-calibrated vs greedy,ua-uncalibrated vs greedy,ua-calibrated vs ua-uncalibrated]" \
-    variations_out=docs/results/variations.json
+    variations_out="$RESULTS/variations.json"
 }
 
 ALL=(policy calib_demos calibrate sweep online screen calib_rollouts failure_calib study released

@@ -33,7 +33,11 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from uatorchrl.errors import ConfigError
-from uatorchrl.modules.selector import DEFAULT_TAU
+
+# Kept free of torch and the modules (the command line parses and reports a bad key at once).
+DEFAULT_TAU = 5.0
+"""The selector's ``tau`` (voxels, ``"euclidean"``) when neither ``tau`` nor ``tau_cm`` is given
+(the authors' released setting); :mod:`uatorchrl.modules.selector` reads it from here."""
 
 __all__ = [
     "CONFIG_DIR",

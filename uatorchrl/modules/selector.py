@@ -70,6 +70,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
+from uatorchrl.config import DEFAULT_TAU  # defined with the config schema, which is light
 from uatorchrl.heads import SCALED_LOGITS_KEY, flat_translation_index, unflatten_translation_index
 
 Distance = Literal["squared", "euclidean"]
@@ -92,8 +93,6 @@ _FLOOR_ALPHA = math.exp(-59.0)  # below this alpha, probabilities()' floor (e**-
 _GATHER_COST_NS = 6
 _UNIT_RTOL = 1e-6  # cm -> voxel conversions this close to a shell / an integer snap onto it
 _ANISO_RTOL = 1e-3  # per-axis voxel sizes must agree this closely for a cm ball
-DEFAULT_TAU = 5.0
-"""``tau`` (voxels, ``"euclidean"``) when neither ``tau`` nor ``tau_cm`` is given."""
 DEFAULT_SEARCH_SIZE = 20.0
 """Algorithm 2's ``D`` (voxels) when neither ``search_size`` nor ``search_size_cm`` is given."""
 

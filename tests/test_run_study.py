@@ -1,0 +1,183 @@
+"""``scripts/run_study.sh``: every stage's commands are valid ``uatorchrl`` commands, wired to the
+files the earlier stages write.
+
+The study runs for many hours; a wrong key in its 15th stage would only show then. Here a
+stand-in ``uatorchrl`` parses each command with the real config schemas
+(:func:`uatorchrl.cli.parse`: an unknown key or a wrong type fails) and records it; nothing
+runs. The decision files the stages read (the sweep's ``selector.json``, the screen's results,
+the experts' table, the degradation runs) are hand-made, so the expected choices are known.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPT = ROOT / "scripts" / "run_study.sh"
+TASKS = ["PickCube-v1", "PushCube-v1", "PullCubeTool-v1"]
+
+STAND_IN = f"""#!{sys.executable}
+import json, os, sys
+from uatorchrl.cli import parse
+parse(sys.argv[1], sys.argv[2:])  # the real schema: an unknown key or a bad value raises
+with open(os.environ["STAND_IN_LOG"], "a") as f:
+    f.write(json.dumps([sys.argv[1], *sys.argv[2:]]) + "\\n")
+"""
+
+
+def _write(path: Path, obj) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(obj))
+
+
+@pytest.fixture
+def study(tmp_path):
+    """Run stages of the script with the stand-in; returns (run, log, paths)."""
+    bin_ = tmp_path / "bin"
+    bin_.mkdir()
+    (bin_ / "uatorchrl").write_text(STAND_IN)
+    (bin_ / "python").write_text(f'#!/bin/sh\nexec "{sys.executable}" "$@"\n')
+    for f in bin_.iterdir():
+        f.chmod(0o755)
+    paths = {
+        "BIN": bin_,
+        "RUN": tmp_path / "run",
+        "CKPT": tmp_path / "ckpt" / "policy.pt",
+        "CAL": tmp_path / "cal",
+        "OUT": tmp_path / "out",
+        "RESULTS": tmp_path / "results",
+    }
+    log = tmp_path / "commands.jsonl"
+    env = {**os.environ, **{k: str(v) for k, v in paths.items()}, "STAND_IN_LOG": str(log)}
+
+    def run(*stages: str) -> subprocess.CompletedProcess:
+        log.unlink(missing_ok=True)
+        return subprocess.run(
+            ["bash", str(SCRIPT), *stages], env=env, capture_output=True, text=True, timeout=300
+        )
+
+    def commands() -> list[list[str]]:
+        return [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
+
+    return run, commands, paths
+
+
+def _args(cmd: list[str]) -> dict[str, str]:
+    return dict(a.split("=", 1) for a in cmd[1:] if "=" in a)
+
+
+def test_the_policy_stage_refuses_an_unfinished_run_and_copies_a_finished_one(study):
+    run, _, p = study
+    p["RUN"].mkdir()
+    torch.save({"step": 5000}, p["RUN"] / "checkpoint.pt")
+    res = run("policy")
+    assert res.returncode != 0 and "at step 5000 of 6000: finish training first" in res.stderr
+    torch.save({"step": 6000}, p["RUN"] / "checkpoint.pt")
+    for name in ("policy.pt", "policy_step1500.pt", "policy_step3000.pt"):
+        (p["RUN"] / name).write_text(name)
+    p["CKPT"].parent.mkdir()
+    res = run("policy")
+    assert res.returncode == 0, res.stderr
+    assert p["CKPT"].read_text() == "policy.pt"
+    assert (p["CKPT"].parent / "policy_step3000.pt").read_text() == "policy_step3000.pt"
+
+
+def test_every_stage_is_a_valid_command_wired_to_the_files_before_it(study):
+    run, commands, p = study
+    cal, out, var = p["CAL"], p["OUT"], p["OUT"] / "variations"
+    # the stages that choose, on an empty calibration folder
+    res = run("calib_demos", "calibrate", "sweep")
+    assert res.returncode == 0, res.stderr
+    cmds = commands()
+    assert [c[0] for c in cmds] == ["demos", "calibrate", "calibrate", "sweep"]
+    assert _args(cmds[0])["split"] == "calib" and _args(cmds[0])["episodes"] == "25"
+    assert _args(cmds[2])["per_head"] == "true"
+    assert _args(cmds[2])["out"] == f"{cal}/per_head"
+    assert _args(cmds[3])["temperature_modes"] == "[shared,per_head]"
+
+    # what they would have written: the winner is per-head with discordance 0.3 (> 0.25:
+    # 200 seeds per task); PullCubeTool failed its 30 screened seeds (dropped)
+    _write(
+        cal / "selector.json",
+        {
+            "chosen": {"temperature_mode": "per_head", "method": "exact", "tau": 2.0},
+            "online": {"winner": "w", "candidates": {"w": {"discordance_with_greedy": 0.3}}},
+        },
+    )
+    screened = {"PickCube-v1": 20, "PushCube-v1": 3, "PullCubeTool-v1": 0}
+    _write(
+        out / "screen" / "results.json",
+        {
+            "per_task": {
+                t: {"greedy": {"episodes": 30, "success": s / 30}} for t, s in screened.items()
+            }
+        },
+    )
+    stages = "online screen calib_rollouts failure_calib study released quality report test_demos"
+    res = run(*stages.split())
+    assert res.returncode == 0, res.stderr
+    by_out = {_args(c).get("out"): c for c in commands()}
+    per_head = f"{cal}/per_head/temperatures.json"
+    assert _args(by_out[f"{out}/screen"])["temperatures"] == per_head
+    assert _args(by_out[f"{out}/screen"])["strategies"] == "[greedy]"
+    calib = _args(by_out[f"{out}/calib"])
+    assert (calib["split"], calib["seed_offset"], calib["episodes"]) == ("calib", "1000", "50")
+    assert calib["tasks"] == "[PickCube-v1,PushCube-v1]"
+    st = _args(by_out[f"{out}/study"])
+    assert st["episodes"] == "200" and st["tasks"] == "[PickCube-v1,PushCube-v1]"
+    assert st["temperatures"] == per_head
+    assert st["abstain.report"] == f"{out}/failure_calib/uncertainty.json"
+    rel = _args(by_out[f"{out}/released"])
+    assert rel["temperatures"] == f"{cal}/temperatures.json"  # the released setting: shared T
+    assert rel["selector.tau"] == "5.0" and rel["selector.method"] == "sparse"
+    q = _args(by_out[f"{out}/quality_step1500"])
+    assert q["checkpoint"] == f"{p['CKPT'].parent}/policy_step1500.pt"
+    assert q["temperatures"] == f"{cal}/step1500/per_head/temperatures.json"
+    rep = _args(by_out[f"{p['RESULTS']}/study.json"])
+    assert rep["quality"].endswith(f"final@6000={out}/study]")
+    assert rep["secondary_seeds"] == "100"
+
+    # the second study: PushCube's experts replay 9 of 20 under distractors (dropped there)
+    DROPPED = ("distractors", "PushCube-v1")  # noqa: N806
+    rows = [
+        {"variation": v, "task": t, "replay_success": 9 if (v, t) == DROPPED else 15}
+        for v in ("distractors", "camera_shift", "stale_calibration", "depth_noise")
+        for t in TASKS
+    ]
+    _write(var / "experts.json", rows)
+    for preset, drop in [("distractors", 5), ("camera_shift", 12), ("stale_calibration", 1)]:
+        _write(
+            var / "degradation" / f"{preset}@1" / "results.json",
+            {"per_task": {"PickCube-v1": {"greedy": {"success": (20 - drop) / 30}}}},
+        )
+    _write(
+        var / "degradation" / "depth_noise@1" / "results.json",
+        {"per_task": {"PickCube-v1": {"greedy": {"success": 20 / 30}}}},
+    )
+    res = run("var_degradation", "var_choose", "var_calib_demos", "var_calibrate", "var_study")
+    assert res.returncode == 0, res.stderr
+    assert (var / "second_variation").read_text() == "camera_shift"
+    by_out = {_args(c).get("out"): c for c in commands()}
+    deg = _args(by_out[f"{var}/degradation/distractors@2"])
+    assert deg["tasks"] == "[PickCube-v1]" and deg["variation.magnitude"] == "2"
+    assert (
+        _args(by_out[f"{var}/degradation/camera_shift@1"])["tasks"] == "[PickCube-v1,PushCube-v1]"
+    )
+    vs = _args(by_out[f"{var}/distractors/study"])
+    assert vs["tasks"] == "[PickCube-v1]" and vs["variation.preset"] == "distractors"
+    assert vs["selector_file"] == f"{cal}/distractors/selector.json"
+    assert _args(by_out["data/demos_distractors"])["variation.preset"] == "distractors"
+
+    # a mistyped key anywhere fails the stage with the schema's message
+    (p["BIN"] / "uatorchrl").write_text(
+        STAND_IN.replace("sys.argv[2:])", "sys.argv[2:] + ['episods=1'])")
+    )
+    res = run("screen")
+    assert res.returncode != 0 and "unknown config key 'episods'" in res.stderr
