@@ -47,7 +47,15 @@ WORKERS=${WORKERS:-2}
 MANIFEST=checkpoints/ten_task/demos_manifest.json
 STEPS=${STEPS:-6000}
 read -r -a SNAPSHOTS <<<"${SNAPSHOTS:-1500 3000}"
-POOL=(collector.branching=true "collector.workers=$WORKERS" progress=false)
+# Each task's episodes end at success or at twice its longest expert demo (keyframes, from the
+# reference manifest): the six-task study's rule (10 = 2 x 5 for every task), per task. The env's
+# own budget (and the time feature the policy saw in training) stays 25.
+CUTS=$("$BIN/python" -c "import json,sys
+m=json.load(open(sys.argv[1]))['tasks']
+print('{' + ', '.join(f'{t}: {2 * max(e[\"keyframes\"] for e in v[\"splits\"][\"train\"][\"kept\"].values())}'
+                      for t, v in sorted(m.items())) + '}')" "$MANIFEST")
+POOL=(collector.branching=true "collector.workers=$WORKERS" "collector.max_keyframes_per_task=$CUTS"
+  progress=false)
 VARIATION=${VARIATION:-distractors}
 PRESETS=(distractors camera_shift stale_calibration depth_noise)
 MAGNITUDES=(0.5 1 2)
@@ -118,7 +126,7 @@ stage_sweep() {
 stage_online() {
   run "$U" online-check checkpoint="$CKPT" selector_file="$CAL/selector.json" \
     temperatures="$CAL/temperatures.json" per_head_temperatures="$CAL/per_head/temperatures.json" \
-    workers="$WORKERS" out="$OUT/online_check"
+    workers="$WORKERS" max_keyframes_per_task="$CUTS" out="$OUT/online_check"
 }
 
 stage_screen() {
@@ -271,7 +279,7 @@ stage_var_online() {
   run "$U" online-check checkpoint="$CKPT" selector_file="$c/selector.json" \
     temperatures="$c/temperatures.json" per_head_temperatures="$c/per_head/temperatures.json" \
     "tasks=$(var_tasks "$VARIATION")" variation.preset="$VARIATION" workers="$WORKERS" \
-    out="$VAR_OUT/$VARIATION/online_check"
+    max_keyframes_per_task="$CUTS" out="$VAR_OUT/$VARIATION/online_check"
 }
 
 stage_var_study() {

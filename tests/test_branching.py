@@ -295,7 +295,7 @@ def test_branching_equals_each_strategy_alone_on_the_shipped_checkpoint(pickcube
         {(task, s): seeds for s in policies},
         policies,
         workers=2,
-        max_keyframes=mk,
+        max_keyframes={task: mk},  # a per-task cut: the workers' StudyEnv applies it
         on_episode=lambda s, r: finished.append((s, r["seed"])),
     )
     assert sorted(finished) == sorted((s, x) for s in policies for x in seeds)
@@ -392,14 +392,16 @@ def test_branching_config_errors(tiny_checkpoint, tmp_path):
 def test_evaluate_records_branching_results_as_rows(tiny_checkpoint, tmp_path, monkeypatch, capsys):
     import json
 
+    from uatorchrl.errors import ConfigError
     from uatorchrl.evaluation import branching
     from uatorchrl.evaluation.evaluate import evaluate, resolve
     from uatorchrl.evaluation.store import fingerprint, read_keyframes
 
-    calls = []
+    calls, cuts = [], []
 
     def fake(pending, policies, *, workers, max_keyframes, env_kwargs, on_episode):
         calls.append((dict(pending), list(policies), workers))
+        cuts.append(max_keyframes)
         for (task, strategy), seeds in pending.items():
             for seed in seeds:
                 log = [{"keyframe": 0, "max_prob": 0.5, "planning_failed": False}]
@@ -426,3 +428,15 @@ def test_evaluate_records_branching_results_as_rows(tiny_checkpoint, tmp_path, m
     evaluate(_config(tiny_checkpoint, tmp_path, "tasks=[PickCube-v1,PushCube-v1]",
                      "collector.branching=false"))  # fmt: skip
     assert "12 of 12 episodes already" in capsys.readouterr().out and len(calls) == 1
+    # per-task cuts reach the pool as {task: cut}, and are a setting the episodes depend on
+    assert cuts == [{"PickCube-v1": None, "PushCube-v1": None}]
+    cut = ("collector.max_keyframes=10", "collector.max_keyframes_per_task={PickCube-v1: 3}")
+    evaluate(_config(tiny_checkpoint, tmp_path, "tasks=[PickCube-v1,PushCube-v1]", *cut))
+    assert cuts[-1] == {"PickCube-v1": 3, "PushCube-v1": 10} and len(calls) == 2
+    assert "0 of 12 episodes already" in capsys.readouterr().out
+    with pytest.raises(ConfigError, match="max_keyframes_per_task.*NoSuchTask-v1"):
+        resolve(
+            _config(
+                tiny_checkpoint, tmp_path, "collector.max_keyframes_per_task={NoSuchTask-v1: 3}"
+            )
+        )

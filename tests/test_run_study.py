@@ -18,6 +18,7 @@ from pathlib import Path
 
 import pytest
 import torch
+import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "run_study.sh"
@@ -134,6 +135,11 @@ def test_every_stage_is_a_valid_command_wired_to_the_files_before_it(study):
     assert st["episodes"] == "200" and st["tasks"] == "[PickCube-v1,PushCube-v1]"
     assert st["temperatures"] == per_head
     assert st["abstain.report"] == f"{out}/failure_calib/uncertainty.json"
+    # episodes end at twice each task's longest demo (the manifest's keyframes), online too
+    cuts = yaml.safe_load(st["collector.max_keyframes_per_task"])
+    assert cuts["PickCube-v1"] == 6 and cuts["StackPyramid-v1"] == 16 and len(cuts) == 10
+    online = next(c for c in commands() if c[0] == "online-check")
+    assert _args(online)["max_keyframes_per_task"] == st["collector.max_keyframes_per_task"]
     rel = _args(by_out[f"{out}/released"])
     assert rel["temperatures"] == f"{cal}/temperatures.json"  # the released setting: shared T
     assert rel["selector.tau"] == "5.0" and rel["selector.method"] == "sparse"

@@ -133,6 +133,11 @@ class CollectorConfig:
     max_keyframes: int | None = _help(
         "keyframes after which an episode is cut (the collector's max_frames_per_traj)", None
     )
+    max_keyframes_per_task: dict[str, int] = _help(
+        "per-task cuts overriding max_keyframes for the tasks named, e.g. "
+        "{PickCube-v1: 6, StackPyramid-v1: 16}",
+        factory=dict,
+    )
     lockstep: bool = _help(
         "run the strategies in one episode while they choose greedy's action; re-run only "
         "the episodes where one chose otherwise (identical results, fewer episodes)",
@@ -421,6 +426,9 @@ class OnlineCheckConfig:
     )
     workers: int = _help("collector worker processes (branching)", 2)
     max_keyframes: int | None = _help("keyframes after which an episode is cut", None)
+    max_keyframes_per_task: dict[str, int] = _help(
+        "per-task cuts overriding max_keyframes for the tasks named", factory=dict
+    )
     variation: VariationConfig = _help(
         "the deployment variation to choose under (its calib seeds; off: the nominal env)",
         factory=VariationConfig,
@@ -575,6 +583,16 @@ def _leaf_keys(schema: type) -> list[str]:
     return out
 
 
+def _open_mappings(node: DictConfig, schema: type) -> None:
+    """Let the ``dict`` fields take keys of their own (struct mode, which refuses unknown keys,
+    reaches into them otherwise); their value types are still checked."""
+    for f in dataclasses.fields(schema):
+        if dataclasses.is_dataclass(f.type):
+            _open_mappings(node[f.name], f.type)
+        elif getattr(f.type, "__origin__", None) is dict:
+            OmegaConf.set_struct(node[f.name], False)
+
+
 def _merge(base: DictConfig, layer: Any, where: str, schema: type) -> DictConfig:
     try:
         return OmegaConf.merge(base, layer)
@@ -627,6 +645,7 @@ def load_config(
     """
     base = OmegaConf.structured(schema)
     OmegaConf.set_struct(base, True)
+    _open_mappings(base, schema)
     if path is not None:
         p = Path(path)
         if not p.is_file():

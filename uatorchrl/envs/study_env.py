@@ -55,7 +55,7 @@ from uatorchrl.envs.keyframe_env import (
     ManiSkillKeyframeEnv,
     _die_with_parent,
 )
-from uatorchrl.envs.tasks import get_task
+from uatorchrl.envs.tasks import get_task, keyframe_cut
 
 __all__ = [
     "IDLE_ITEM",
@@ -106,8 +106,9 @@ class StudyEnv(EnvBase):
             "seed", "replay", "lead"}``; ``None`` stops the env.
         tasks: every task the items may name (the action spec spans their scene boxes; the
             first task's env is built at once, for the observation spec).
-        max_keyframes: keyframes after which an episode is truncated (replayed ones count);
-            ``None``: each task's budget only.
+        max_keyframes: keyframes after which an episode is truncated (replayed ones count): one
+            number for every task, or ``{task: number}`` (a task it does not name: its budget
+            only); ``None``: each task's budget only.
         env_kwargs: extra :class:`~uatorchrl.envs.keyframe_env.ManiSkillKeyframeEnv` arguments,
             for every task (not ``episode_seeds`` or videos: the items name the seeds).
         poll_seconds: how long a reset waits for an item before it returns an idle episode.
@@ -126,7 +127,7 @@ class StudyEnv(EnvBase):
         work: Any,
         tasks: Sequence[str],
         *,
-        max_keyframes: int | None = None,
+        max_keyframes: int | Mapping[str, int] | None = None,
         env_kwargs: Mapping[str, Any] | None = None,
         poll_seconds: float = 0.2,
     ) -> None:
@@ -144,9 +145,7 @@ class StudyEnv(EnvBase):
                 f"StudyEnv takes its seeds from the work items and films nothing: drop {bad} "
                 "from env_kwargs"
             )
-        if max_keyframes is not None and max_keyframes < 1:
-            raise ValueError(f"max_keyframes must be >= 1 or None, got {max_keyframes}")
-        self.max_keyframes = max_keyframes
+        self.max_keyframes = {t: keyframe_cut(max_keyframes, t) for t in self.tasks}
         self.poll_seconds = float(poll_seconds)
         self.work = work
         self.envs: dict[str, ManiSkillKeyframeEnv] = {}
@@ -236,10 +235,11 @@ class StudyEnv(EnvBase):
                     "a prefix of an unfinished episode"
                 )
             out = nxt.exclude("reward", *self.done_keys)
-        if self.max_keyframes is not None and env._keyframe >= self.max_keyframes:
+        cut = self.max_keyframes[item["task"]]
+        if cut is not None and env._keyframe >= cut:
             raise ReplayError(
                 f"work item {item['id']} replays {len(item['replay'])} keyframes, not fewer "
-                f"than max_keyframes={self.max_keyframes}"
+                f"than max_keyframes={cut} of {item['task']}"
             )
         self._current = env
         out.update(self.full_done_spec.zero())
@@ -260,11 +260,8 @@ class StudyEnv(EnvBase):
             out.set("done", torch.ones(1, dtype=torch.bool))
             return out
         out = env._step(tensordict)
-        if (
-            self.max_keyframes is not None
-            and env._keyframe >= self.max_keyframes
-            and not bool(out["done"].any())
-        ):
+        cut = self.max_keyframes[env.spec_task.env_id]
+        if cut is not None and env._keyframe >= cut and not bool(out["done"].any()):
             out.set("truncated", torch.ones(1, dtype=torch.bool))
             out.set("done", torch.ones(1, dtype=torch.bool))
         return self._tag(out)

@@ -64,6 +64,7 @@ Examples:
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 _SOLUTIONS = "mani_skill.examples.motionplanning.panda.solutions"
@@ -382,6 +383,42 @@ def resolve_tasks(tasks) -> list[str]:
     if bad:
         raise ConfigError(f"unknown task(s) {bad}; the tasks are {known} (or tasks=[all])")
     return list(tasks)
+
+
+def keyframe_cut(max_keyframes: int | Mapping[str, int] | None, task: str) -> int | None:
+    """The keyframes after which an evaluation cuts ``task``'s episodes (``None``: its budget).
+
+    ``max_keyframes`` is one number for every task, or ``{task: number}`` (a task it does not
+    name runs to its budget). Cutting does not change the env: its budget (and the proprio
+    time feature computed from it, which the policy was trained with) stays the task's.
+
+    Raises:
+        ValueError: a cut below 1.
+
+    Examples:
+        >>> keyframe_cut(10, "PickCube-v1"), keyframe_cut({"PickCube-v1": 6}, "PushCube-v1")
+        (10, None)
+    """
+    cut = max_keyframes.get(task) if isinstance(max_keyframes, Mapping) else max_keyframes
+    if cut is not None and int(cut) < 1:
+        raise ValueError(f"max_keyframes must be >= 1 or None, got {cut!r} for {task}")
+    return None if cut is None else int(cut)
+
+
+def check_keyframe_cuts(cuts: Mapping[str, int], key: str = "max_keyframes_per_task") -> dict:
+    """``{task: cut}`` as a config gives it, checked: known tasks, cuts >= 1.
+
+    Raises:
+        ConfigError: an unknown task or a cut below 1 (the message names ``key``).
+    """
+    from uatorchrl.errors import ConfigError
+
+    bad = {t: c for t, c in cuts.items() if t not in TASKS or int(c) < 1}
+    if bad:
+        raise ConfigError(
+            f"{key}: {bad} are not registered tasks with cuts >= 1; the tasks are {list(TASKS)}"
+        )
+    return {t: int(c) for t, c in cuts.items()}
 
 
 def get_task(name: str) -> TaskSpec:

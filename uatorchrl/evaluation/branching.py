@@ -370,7 +370,7 @@ def run_branching(
     policies: Mapping[str, Any] | BranchingPolicy,
     *,
     workers: int = 1,
-    max_keyframes: int | None = None,
+    max_keyframes: int | Mapping[str, int | None] | None = None,
     env_kwargs: dict[str, Any] | None = None,
     on_episode: Callable[[str, dict[str, Any]], None] | None = None,
     progress: Any = None,
@@ -385,7 +385,8 @@ def run_branching(
             :class:`~uatorchrl.lockstep.BranchingPolicy` of them.
         workers: collector worker processes; each keeps one keyframe env per task it meets.
         max_keyframes: keyframes after which an episode is truncated (``None``: each task's
-            budget), as :func:`~uatorchrl.evaluation.rollout.run_episodes`' ``max_keyframes``.
+            budget), as :func:`~uatorchrl.evaluation.rollout.run_episodes`' ``max_keyframes``;
+            or ``{task: cut}`` (:func:`~uatorchrl.envs.tasks.keyframe_cut`).
         env_kwargs: extra keyframe-env arguments for every task (no seeds or videos).
         on_episode: called with ``(strategy, result)`` as each strategy's episode ends.
         progress: an object with ``update(n)`` (a tqdm bar), advanced per result.

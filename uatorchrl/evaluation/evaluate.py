@@ -34,7 +34,7 @@ from typing import Any
 from uatorchrl.checkpoint import check_tasks, read_checkpoint
 from uatorchrl.config import AbstainConfig, EvaluateConfig
 from uatorchrl.data.splits import check_split, split_seeds
-from uatorchrl.envs.tasks import task_names
+from uatorchrl.envs.tasks import check_keyframe_cuts, task_names
 from uatorchrl.errors import ConfigError
 from uatorchrl.evaluation.report import summarise
 from uatorchrl.evaluation.store import (
@@ -110,6 +110,19 @@ def selector_extra(selector: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def keyframe_cuts(run: dict[str, Any], tasks: list[str]) -> dict[str, int | None]:
+    """Each task's cut: ``max_keyframes_per_task`` where it names the task, else
+    ``max_keyframes`` (``None``: the task's budget).
+
+    Examples:
+        >>> keyframe_cuts({"max_keyframes": 10, "max_keyframes_per_task": {"PickCube-v1": 6}},
+        ...               ["PickCube-v1", "StackCube-v1"])
+        {'PickCube-v1': 6, 'StackCube-v1': 10}
+    """
+    per_task = run.get("max_keyframes_per_task") or {}
+    return {t: per_task.get(t, run["max_keyframes"]) for t in tasks}
+
+
 def _check_positive(name: str, value: Any) -> None:
     if not isinstance(value, int) or value < 1:
         raise ConfigError(f"{name} must be a positive integer, got {value!r}: set {name}=N")
@@ -157,6 +170,9 @@ def resolve(cfg: EvaluateConfig) -> dict[str, Any]:
     mk = cfg.collector.max_keyframes
     if mk is not None and mk < 1:
         raise ConfigError(f"collector.max_keyframes must be >= 1 or null, got {mk!r}")
+    mk_tasks = check_keyframe_cuts(
+        dict(cfg.collector.max_keyframes_per_task), "collector.max_keyframes_per_task"
+    )
     if cfg.collector.backend not in ("local", "ray"):
         raise ConfigError(f"collector.backend must be local or ray, got {cfg.collector.backend!r}")
     if cfg.cameras != "default":
@@ -279,6 +295,8 @@ def resolve(cfg: EvaluateConfig) -> dict[str, Any]:
         "backend": cfg.collector.backend,
         "ray_address": cfg.collector.ray_address,
         "max_keyframes": mk,
+        # per-task cuts (a fingerprint input only when set)
+        "max_keyframes_per_task": mk_tasks or None,
         "lockstep": bool(cfg.collector.lockstep),
         "branching": bool(cfg.collector.branching),
         "cameras": cfg.cameras,
@@ -474,7 +492,7 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
             policy,
             seeds,
             workers=int(run["workers"]),
-            max_keyframes=run["max_keyframes"],
+            max_keyframes=keyframe_cuts(run, [task])[task],
             env_kwargs=env_kwargs,
             on_episode=on_episode,
             progress=progress,
@@ -580,7 +598,7 @@ def _branching(run, todo, policy_for, record, bar) -> None:
         pending,
         {s: policy_for(s) for s in strategies},
         workers=int(run["workers"]),
-        max_keyframes=run["max_keyframes"],
+        max_keyframes=keyframe_cuts(run, sorted({t for t, _ in pending})),
         env_kwargs=env_kwargs,
         on_episode=on_episode,
     )

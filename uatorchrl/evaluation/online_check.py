@@ -137,6 +137,7 @@ def online_check(cfg) -> dict[str, Any]:
 
     from uatorchrl.checkpoint import load_actor
     from uatorchrl.data.splits import split_seeds
+    from uatorchrl.envs.tasks import check_keyframe_cuts
     from uatorchrl.evaluation import branching
     from uatorchrl.evaluation.store import EPISODES_FILE, EpisodeLog, read_episodes, sha256_file
     from uatorchrl.modules import TemperatureScaler
@@ -181,13 +182,16 @@ def online_check(cfg) -> dict[str, Any]:
     policies = {"greedy": make_policy(actor, "greedy", scaler=scalers.get("shared"))}
     # a variation is part of every fingerprint (only when set: nominal records stay valid)
     vary = () if varied is None else (varied,)
-    prints = {"greedy": _fingerprint(ckpt_sha, "greedy", cfg.max_keyframes, *vary)}
+    # per-task cuts: {task: cut} in place of the one number (only when set, as the variation)
+    per_task = check_keyframe_cuts(dict(cfg.max_keyframes_per_task))
+    cut = {t: per_task.get(t, cfg.max_keyframes) for t in tasks} if per_task else cfg.max_keyframes
+    prints = {"greedy": _fingerprint(ckpt_sha, "greedy", cut, *vary)}
     for name, c in cands.items():
         mode = c.get("temperature_mode") or "shared"
         kw = candidate_settings(c)
         policies[name] = make_policy(actor, "ua-calibrated", scaler=scalers[mode], **kw)
         prints[name] = _fingerprint(
-            ckpt_sha, sha256_file(temps[mode]), kw, cfg.max_keyframes, *vary
+            ckpt_sha, sha256_file(temps[mode]), kw, cut, *vary
         )  # the settings, not the name: a re-ranked sweep reuses what still applies
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -213,7 +217,7 @@ def online_check(cfg) -> dict[str, Any]:
                 pending,
                 policies,
                 workers=int(cfg.workers),
-                max_keyframes=cfg.max_keyframes,
+                max_keyframes=cut,
                 env_kwargs=None if varied is None else {"variation": varied},
                 on_episode=on_episode,
             )
@@ -228,6 +232,7 @@ def online_check(cfg) -> dict[str, Any]:
         "split": "calib",
         "seeds": {"first": seeds[0], "count": len(seeds)},
         "variation": varied,
+        "max_keyframes": cut,
         "tasks": tasks,
         "criterion": "mean success over tasks; ties within "
         f"{cfg.tie_episodes:g} episode(s) per task go to exact, shared T, smaller tau",

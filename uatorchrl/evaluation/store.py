@@ -90,9 +90,9 @@ def sha256_file(path: str | os.PathLike) -> str:
 
 
 OPTIONAL_FINGERPRINT_KEYS: dict[str, tuple[str, ...]] = {
-    "greedy": ("variation",),
-    "ua-uncalibrated": ("selector_extra", "variation"),
-    "ua-calibrated": ("selector_extra", "variation"),
+    "greedy": ("variation", "max_keyframes_per_task"),
+    "ua-uncalibrated": ("selector_extra", "variation", "max_keyframes_per_task"),
+    "ua-calibrated": ("selector_extra", "variation", "max_keyframes_per_task"),
 }
 for _base in ("greedy", "ua-uncalibrated", "ua-calibrated"):
     OPTIONAL_FINGERPRINT_KEYS[_base + "+abstain"] = OPTIONAL_FINGERPRINT_KEYS[_base]
