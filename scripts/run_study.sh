@@ -104,7 +104,17 @@ sys.exit(f'{sys.argv[1]} is at step {step} of {sys.argv[2]}: finish training fir
          '(scripts/resume_ten_task.sh)' if step < int(sys.argv[2]) else 0)" \
     "$RUN/checkpoint.pt" "$STEPS"
   cp "$RUN/policy.pt" "$CKPT"
-  for s in "${SNAPSHOTS[@]}"; do cp "$RUN/policy_step$s.pt" "$(dirname "$CKPT")/"; done
+  local s dest
+  for s in "${SNAPSHOTS[@]}"; do
+    # a snapshot exported on another checkout is only in the committed folder
+    dest="$(dirname "$CKPT")/policy_step$s.pt"
+    if [ -f "$RUN/policy_step$s.pt" ]; then
+      cp "$RUN/policy_step$s.pt" "$dest"
+    elif [ ! -f "$dest" ]; then
+      echo "policy_step$s.pt is in neither $RUN nor $(dirname "$CKPT")" >&2
+      exit 1
+    fi
+  done
 }
 
 stage_calib_demos() {

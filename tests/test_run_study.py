@@ -88,6 +88,12 @@ def test_the_policy_stage_refuses_an_unfinished_run_and_copies_a_finished_one(st
     assert res.returncode == 0, res.stderr
     assert p["CKPT"].read_text() == "policy.pt"
     assert (p["CKPT"].parent / "policy_step3000.pt").read_text() == "policy_step3000.pt"
+    # a snapshot exported on another checkout is only in the committed folder: kept
+    (p["RUN"] / "policy_step1500.pt").unlink()
+    assert run("policy").returncode == 0
+    (p["CKPT"].parent / "policy_step1500.pt").unlink()
+    res = run("policy")
+    assert res.returncode != 0 and "policy_step1500.pt is in neither" in res.stderr
 
 
 def test_every_stage_is_a_valid_command_wired_to_the_files_before_it(study):
