@@ -64,7 +64,7 @@ Examples:
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 _SOLUTIONS = "mani_skill.examples.motionplanning.panda.solutions"
@@ -403,6 +403,20 @@ def keyframe_cut(max_keyframes: int | Mapping[str, int] | None, task: str) -> in
     if cut is not None and int(cut) < 1:
         raise ValueError(f"max_keyframes must be >= 1 or None, got {cut!r} for {task}")
     return None if cut is None else int(cut)
+
+
+def keyframe_cuts(
+    max_keyframes: int | None, per_task: Mapping[str, int] | None, tasks: Sequence[str]
+) -> dict[str, int | None]:
+    """Each task's cut: ``per_task`` where it names the task, else ``max_keyframes``
+    (``None``: the task's budget).
+
+    Examples:
+        >>> keyframe_cuts(10, {"PickCube-v1": 6}, ["PickCube-v1", "StackCube-v1"])
+        {'PickCube-v1': 6, 'StackCube-v1': 10}
+    """
+    per_task = per_task or {}
+    return {t: per_task.get(t, max_keyframes) for t in tasks}
 
 
 def check_keyframe_cuts(cuts: Mapping[str, int], key: str = "max_keyframes_per_task") -> dict:

@@ -34,7 +34,7 @@ from typing import Any
 from uatorchrl.checkpoint import check_tasks, read_checkpoint
 from uatorchrl.config import AbstainConfig, EvaluateConfig
 from uatorchrl.data.splits import check_split, split_seeds
-from uatorchrl.envs.tasks import check_keyframe_cuts, task_names
+from uatorchrl.envs.tasks import check_keyframe_cuts, keyframe_cuts, task_names
 from uatorchrl.errors import ConfigError
 from uatorchrl.evaluation.report import summarise
 from uatorchrl.evaluation.store import (
@@ -108,19 +108,6 @@ def selector_extra(selector: dict[str, Any]) -> dict[str, Any]:
         if selector.get(k) is not None:
             out[k] = selector[k]
     return out
-
-
-def keyframe_cuts(run: dict[str, Any], tasks: list[str]) -> dict[str, int | None]:
-    """Each task's cut: ``max_keyframes_per_task`` where it names the task, else
-    ``max_keyframes`` (``None``: the task's budget).
-
-    Examples:
-        >>> keyframe_cuts({"max_keyframes": 10, "max_keyframes_per_task": {"PickCube-v1": 6}},
-        ...               ["PickCube-v1", "StackCube-v1"])
-        {'PickCube-v1': 6, 'StackCube-v1': 10}
-    """
-    per_task = run.get("max_keyframes_per_task") or {}
-    return {t: per_task.get(t, run["max_keyframes"]) for t in tasks}
 
 
 def _check_positive(name: str, value: Any) -> None:
@@ -492,7 +479,9 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
             policy,
             seeds,
             workers=int(run["workers"]),
-            max_keyframes=keyframe_cuts(run, [task])[task],
+            max_keyframes=keyframe_cuts(
+                run["max_keyframes"], run.get("max_keyframes_per_task"), [task]
+            )[task],
             env_kwargs=env_kwargs,
             on_episode=on_episode,
             progress=progress,
@@ -598,7 +587,9 @@ def _branching(run, todo, policy_for, record, bar) -> None:
         pending,
         {s: policy_for(s) for s in strategies},
         workers=int(run["workers"]),
-        max_keyframes=keyframe_cuts(run, sorted({t for t, _ in pending})),
+        max_keyframes=keyframe_cuts(
+            run["max_keyframes"], run.get("max_keyframes_per_task"), sorted({t for t, _ in pending})
+        ),
         env_kwargs=env_kwargs,
         on_episode=on_episode,
     )

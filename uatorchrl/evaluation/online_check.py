@@ -137,7 +137,7 @@ def online_check(cfg) -> dict[str, Any]:
 
     from uatorchrl.checkpoint import load_actor
     from uatorchrl.data.splits import split_seeds
-    from uatorchrl.envs.tasks import check_keyframe_cuts
+    from uatorchrl.envs.tasks import check_keyframe_cuts, keyframe_cuts
     from uatorchrl.evaluation import branching
     from uatorchrl.evaluation.store import EPISODES_FILE, EpisodeLog, read_episodes, sha256_file
     from uatorchrl.modules import TemperatureScaler
@@ -184,7 +184,7 @@ def online_check(cfg) -> dict[str, Any]:
     vary = () if varied is None else (varied,)
     # per-task cuts: {task: cut} in place of the one number (only when set, as the variation)
     per_task = check_keyframe_cuts(dict(cfg.max_keyframes_per_task))
-    cut = {t: per_task.get(t, cfg.max_keyframes) for t in tasks} if per_task else cfg.max_keyframes
+    cut = keyframe_cuts(cfg.max_keyframes, per_task, tasks) if per_task else cfg.max_keyframes
     prints = {"greedy": _fingerprint(ckpt_sha, "greedy", cut, *vary)}
     for name, c in cands.items():
         mode = c.get("temperature_mode") or "shared"
