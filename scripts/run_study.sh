@@ -3,7 +3,9 @@
 # stage, in the plan's order: everything that chooses (temperatures, selector, task screen, help
 # threshold) reads calib-split data or greedy alone, and is on disk before the first ua episode
 # of the test split runs. Every stage resumes: the recipes skip the episodes already in their
-# out folder, and a stage whose output exists is skipped. Commit after each stage.
+# out folder, and a stage whose output exists is skipped. Commit after each stage: OUT
+# (outputs/ten_task) is tracked by git (.gitignore ignores the rest of outputs/), so a stage
+# stopped in one checkout resumes from the committed episodes in another.
 #
 # Usage: bash scripts/run_study.sh [stage ...]      (default: every stage, in this order)
 #   policy          copy the finished run's policy and snapshots to checkpoints/ten_task/
