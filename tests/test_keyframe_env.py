@@ -131,6 +131,54 @@ def test_planning_failure_is_a_failed_keyframe(env):
     assert int(out["keyframe"]) == 1 and not bool(out["done"])
 
 
+def _untimeable(*args, **kwargs):
+    # what mplib 0.1.1's Planner.TOPP raises for a path without a feasible timing
+    raise RuntimeError("Fail to parameterize path")
+
+
+@pytest.mark.parametrize("rrt_too", [False, True])
+def test_an_untimeable_plan_is_a_planning_failure_not_a_crash(env, monkeypatch, rrt_too):
+    """A screw plan mplib cannot time falls back to RRTConnect like a screw plan that fails;
+    when that cannot be timed either, the keyframe is a failed one (nothing moved)."""
+    td = _reset(env, 0)
+    before = td["observation", "tcp_pose"].clone()
+    planner = env._planner
+    calls = []
+    rrt = planner.move_to_pose_with_RRTConnect
+
+    def screw(*args, **kwargs):
+        calls.append("screw")
+        _untimeable()
+
+    def fallback(*args, **kwargs):
+        calls.append("rrt")
+        return _untimeable() if rrt_too else rrt(*args, **kwargs)
+
+    monkeypatch.setattr(planner, "move_to_pose_with_screw", screw)
+    monkeypatch.setattr(planner, "move_to_pose_with_RRTConnect", fallback)
+    action = _stay(td)
+    action[:3] += torch.tensor([0.0, 0.0, 0.05])  # 5 cm up: free space
+    out = env.step(td.set("action", action))["next"]
+    assert calls == ["screw", "rrt"]
+    assert bool(out["planning_failed"]) == rrt_too
+    moved = (out["observation", "tcp_pose"][:3] - before[:3]).norm()
+    assert float(moved) < 1e-3 if rrt_too else abs(float(moved) - 0.05) < 5e-3
+    assert int(out["keyframe"]) == 1
+
+
+def test_other_planner_errors_propagate(env, monkeypatch):
+    td = _reset(env, 0)
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("something else")
+
+    monkeypatch.setattr(env._planner, "move_to_pose_with_screw", broken)
+    action = _stay(td)
+    action[:3] += torch.tensor([0.0, 0.0, 0.05])
+    with pytest.raises(RuntimeError, match="something else"):
+        env.step(td.set("action", action))
+
+
 def test_budget_truncates(env):
     short = ManiSkillKeyframeEnv("PickCube-v1", keyframe_budget=2)
     td = _reset(short, 0)

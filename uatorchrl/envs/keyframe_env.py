@@ -48,9 +48,10 @@ import logging
 import math
 import os
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -334,6 +335,24 @@ def _place_distractors(task_env, spec: DistractorSpec, scene_bounds: Sequence[fl
         )
     task_env._uat_distractor_info = info
     task_env._uat_keepout = keepout
+
+
+# mplib 0.1.1's time parameterisation (TOPP-RA, in ``Planner.TOPP``) raises this when a planned
+# path admits no feasible timing; it is raised before a single step is executed. Seen on the
+# ten-task study's screen (a StackPyramid-v1 / PegInsertionSide-v1 screw plan, 2026-12-20), where
+# it killed a collector worker instead of counting as the failed keyframe it is.
+_TOPP_FAILURE = "Fail to parameterize path"
+
+
+def _plan_and_run(move: Callable[..., Any], pose: Any, refine_steps: int) -> Any:
+    """``move(pose, refine_steps=...)``, with a path that cannot be timed returned as ``-1`` (the
+    motion planner's "no plan"), like any other planning failure; other errors propagate."""
+    try:
+        return move(pose, refine_steps=refine_steps)
+    except RuntimeError as err:
+        if _TOPP_FAILURE not in str(err):
+            raise
+        return -1
 
 
 class ManiSkillKeyframeEnv(EnvBase):
@@ -771,9 +790,9 @@ class ManiSkillKeyframeEnv(EnvBase):
         # whatever ran before it in this process
         seed_motion_planner(planning_seed(self._episode_seed, self._keyframe))
         with contextlib.redirect_stdout(io.StringIO()):  # the solver prints planner statuses
-            res = planner.move_to_pose_with_screw(pose, refine_steps=self.refine_steps)
+            res = _plan_and_run(planner.move_to_pose_with_screw, pose, self.refine_steps)
             if isinstance(res, int) and res == -1:
-                res = planner.move_to_pose_with_RRTConnect(pose, refine_steps=self.refine_steps)
+                res = _plan_and_run(planner.move_to_pose_with_RRTConnect, pose, self.refine_steps)
         return not (isinstance(res, int) and res == -1)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
