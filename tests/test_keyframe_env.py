@@ -162,7 +162,10 @@ def test_an_untimeable_plan_is_a_planning_failure_not_a_crash(env, monkeypatch, 
     assert calls == ["screw", "rrt"]
     assert bool(out["planning_failed"]) == rrt_too
     moved = (out["observation", "tcp_pose"][:3] - before[:3]).norm()
-    assert float(moved) < 1e-3 if rrt_too else abs(float(moved) - 0.05) < 5e-3
+    if rrt_too:
+        assert float(moved) < 1e-3  # nothing executed
+    else:
+        assert abs(float(moved) - 0.05) < 5e-3  # RRTConnect took it there
     assert int(out["keyframe"]) == 1
 
 
