@@ -21,7 +21,7 @@
 #   quality         the 25 % and 50 % snapshots, greedy and ua-calibrated, 30 test seeds
 #   report          docs/results/study.json (secondary comparisons on the first 100 seeds per
 #                   task, as registered), quality.json and their figures
-#   test_demos      25 expert demos per task of the test split (held out: conformal coverage only)
+#   test_demos      25 expert demos per kept task of the test split (held out: conformal coverage only)
 #   failure         failure prediction on the study's test rollouts, conformal voxel sets
 # The second study (docs/study-plan.md, "deployment under change"), after the first:
 #   var_experts      the experts on 20 seeds of every task under each preset (the task rule)
@@ -204,12 +204,14 @@ stage_report() {
 }
 
 stage_test_demos() {
-  run "$U" demos "tasks=[all]" split=test episodes=25 progress=false
+  # the study's tasks (the two the screen dropped have no rollouts to pair the sets with)
+  run "$U" demos "tasks=$(kept_tasks)" split=test episodes=25 progress=false
 }
 
 stage_failure() {
   run "$U" failure calib="$OUT/calib" test="$OUT/study" out="$OUT/failure" selective_risk=max \
-    conformal.checkpoint="$CKPT" conformal.temperatures="$(winner_temperatures)"
+    conformal.checkpoint="$CKPT" conformal.temperatures="$(winner_temperatures)" \
+    "conformal.tasks=$(kept_tasks)"
   cp "$OUT/failure/uncertainty.json" "$RESULTS/uncertainty.json"
 }
 

@@ -218,6 +218,28 @@ def test_model_and_aurocs_match_sklearn(report, folders):
     )
     assert doc["auroc_episode"]["value"] == pytest.approx(roc_auc_score(failed, worst), abs=1e-6)
     assert doc["auroc_episode"]["value"] > 0.75  # success is driven by max_prob
+    # at every keyframe k, among the episodes that reached it: the risk at k
+    test = folders / "test"
+    fp_test = json.loads((test / "run.json").read_text())["fingerprints"][STRATEGY]
+    failed_of = dict(zip(keys, failed))
+    at: dict[int, list[tuple[float, bool]]] = {}
+    for line in (test / KEYFRAMES_FILE).read_text().splitlines():
+        r = json.loads(line)
+        if r["strategy"] == STRATEGY and r["fingerprint"] == fp_test:
+            risk = 1.0 - predict(np.array([[r[f] for f in feats]]))[0]
+            at.setdefault(r["keyframe"], []).append((risk, failed_of[(r["task"], r["seed"])]))
+    by_k = {e["keyframe"]: e for e in doc["auroc_by_keyframe"]}
+    assert sorted(by_k) == sorted(at) == [0, 1, 2, 3]
+    for k, pairs in at.items():
+        risk_k, failed_k = np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs])
+        assert (by_k[k]["n"], by_k[k]["n_failed"]) == (len(pairs), int(failed_k.sum()))
+        assert by_k[k]["value"] == pytest.approx(roc_auc_score(failed_k, risk_k), abs=1e-6)
+    assert by_k[0]["value"] == doc["auroc_first_keyframe"]["value"]
+    for task in TASKS:  # per task, at the first keyframe
+        m = np.array([k[0] == task for k in keys])
+        assert doc["per_task"][task]["auroc_first_keyframe"]["value"] == pytest.approx(
+            roc_auc_score(failed[m], first[m]), abs=1e-6
+        )
     # ECE of P(success) at the first keyframe, 10 equal-width right-closed bins
     p, ok_ = 1.0 - first, ~failed
     edges = np.linspace(0.0, 1.0, 11)
@@ -229,9 +251,22 @@ def test_model_and_aurocs_match_sklearn(report, folders):
 def test_ablation_grid(report):
     doc, _ = report
     rows = doc["ablation"]
-    assert rows[0]["name"] == "default" and len(rows) == 1 + len(ABLATIONS) == 12
-    assert len({tuple(r["features"]) for r in rows[1:]}) == len(ABLATIONS)
+    assert [r["name"] for r in rows[:3]] == [
+        "default", "keyframe index only", "default without the keyframe index"
+    ]  # fmt: skip
+    assert len(rows) == 3 + len(ABLATIONS) == 14
+    assert len({tuple(r["features"]) for r in rows[3:]}) == len(ABLATIONS)
     by = {r["name"]: r for r in rows}
+    assert by["keyframe index only"]["features"] == ["keyframe"]
+    assert by["default without the keyframe index"]["features"] == [
+        f for f in DEFAULT_FEATURES if f != "keyframe"
+    ]
+    # the clock alone: one risk for every first keyframe (AUROC exactly 1/2), and here, where
+    # an episode's length does not depend on its outcome, no better than chance over it either
+    clock = by["keyframe index only"]
+    assert clock["auroc_first_keyframe"]["value"] == 0.5
+    assert abs(clock["auroc_episode"]["value"] - 0.5) < 0.1
+    assert clock["auroc_still_running"] == 0.5
     signal = by["max_prob, raw, translation"]["auroc_episode"]["value"]
     noise = by["neighbourhood_score, raw, translation"]["auroc_episode"]["value"]
     assert signal > 0.75 and abs(noise - 0.5) < 0.15 and signal > noise + 0.15

@@ -155,6 +155,9 @@ def test_every_stage_is_a_valid_command_wired_to_the_files_before_it(study):
     rep = _args(by_out[f"{p['RESULTS']}/study.json"])
     assert rep["quality"].endswith(f"final@6000={out}/study]")
     assert rep["secondary_seeds"] == "100"
+    # the held-out test demos: the study's tasks only (the screen dropped PullCubeTool here)
+    test_demos = next(c for c in commands() if c[0] == "demos" and _args(c)["split"] == "test")
+    assert _args(test_demos)["tasks"] == "[PickCube-v1,PushCube-v1]"
 
     # the second study: PushCube's experts replay 9 of 20 under distractors (dropped there)
     DROPPED = ("distractors", "PushCube-v1")  # noqa: N806

@@ -9,9 +9,12 @@ data anything is judged on). It
   for fitting, and writes it to ``<out>/success_model.json``;
 * reports on the test episodes the AUROC of the failure risk at the first keyframe and over the
   episode (the largest risk over its keyframes), each with an episode-bootstrap 95 % interval,
-  the ECE and the reliability diagram of P(success) at the first keyframe, the same AUROCs for
-  an ablation grid (max probability vs entropy vs neighbourhood score; raw vs calibrated;
-  translation only vs all heads) and per task;
+  the AUROC at every keyframe ``k`` among the episodes still running at ``k`` (the max risk
+  of a long failing episode can rank it by its length alone: these compare episodes of one
+  length), the ECE and the reliability diagram of P(success) at the first keyframe, the same
+  AUROCs for an ablation grid (max probability vs entropy vs neighbourhood score; raw vs
+  calibrated; translation only vs all heads; and two references, the keyframe index alone and
+  the default signals without it) and per task;
 * chooses, for every ``epsilon``, the Learn-then-Test risk threshold
   (:func:`~uatorchrl.calibration.selective.learn_then_test`) on the calibration episodes *held
   out from the fit*, and measures on the test episodes the failure rate among the accepted ones
@@ -31,7 +34,7 @@ Writes under ``out``: ``uncertainty.json`` (the schema below), ``uncertainty.md`
 ``uncertainty.json``::
 
     {"auroc_first_keyframe": {"value", "ci95"}, "auroc_episode": {"value", "ci95"},
-     "success_ece", "selective": [{"epsilon", "delta", "threshold",
+     "auroc_by_keyframe": [{"keyframe", "value", "ci95", "n", "n_failed"}], "success_ece", "selective": [{"epsilon", "delta", "threshold",
      "test_failure_rate_accepted", "test_accepted_share", ...}],
      "conformal_sets": [{"task", "epsilon", "coverage", "n", "mean_set_voxels", ...}],
      "ablation": [...], "per_task": {...}, "counts": {...}, "inputs": {...}, "settings": {...}}
@@ -126,6 +129,9 @@ ABLATIONS: tuple[tuple[str, bool, tuple[str, ...]], ...] = tuple(
 :func:`~uatorchrl.modules.success_predictor.feature_set` (each with the keyframe index)."""
 
 SELECTIVE_RISKS = ("first", "max")
+
+KEYFRAME_ONLY = "keyframe index only"
+WITHOUT_KEYFRAME = "default without the keyframe index"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -321,6 +327,19 @@ def _auroc_entry(risk: np.ndarray, failed: np.ndarray, n_boot: int, seed: int) -
     return {"value": res.auroc, "ci95": ci if ci and None not in ci else None, **entry}
 
 
+def _still_running_mean(sc: _Scored) -> float | None:
+    """The mean over keyframes ``k >= 1`` of the AUROC among the episodes still running at ``k``
+    (keyframes with both outcomes only): the risk's ranking with episode length held fixed."""
+    from uatorchrl.modules.success_predictor import auroc
+
+    vals = [
+        auroc(r, f, n_boot=0).auroc
+        for k, (r, f) in sorted(sc.by_keyframe.items())
+        if k >= 1 and f.any() and not f.all()
+    ]
+    return float(np.mean(vals)) if vals else None
+
+
 # ---------------------------------------------------------------------------------------------
 # The report
 # ---------------------------------------------------------------------------------------------
@@ -334,6 +353,8 @@ class _Scored:
     max: np.ndarray  # [E] largest risk over the keyframes
     failed: np.ndarray  # [E] bool
     tasks: list[str]
+    # keyframe k -> (risk at k, failed) of the episodes that reached keyframe k
+    by_keyframe: dict[int, tuple[np.ndarray, np.ndarray]]
 
 
 def _score(model, rollouts: Rollouts, keep: np.ndarray | None = None) -> _Scored:
@@ -342,11 +363,18 @@ def _score(model, rollouts: Rollouts, keep: np.ndarray | None = None) -> _Scored
     eps = rollouts.episodes if keep is None else [e for e, k in zip(rollouts.episodes, keep) if k]
     data = success_dataset(_rows_of(rollouts, eps), eps, model.features)
     risk = 1.0 - model.success_probability(data.X)
+    failed = data.episode_success == 0
+    frames = np.asarray(data.keyframe)
+    by_keyframe = {}
+    for k in np.unique(frames):
+        at = frames == k  # one row per episode and keyframe
+        by_keyframe[int(k)] = (risk[at], failed[np.asarray(data.groups)[at]])
     return _Scored(
         first=episode_risk(risk, data.groups, data.keyframe, how="first"),
         max=episode_risk(risk, data.groups, data.keyframe, how="max"),
-        failed=data.episode_success == 0,
+        failed=failed,
         tasks=[e[0] for e in data.episodes],
+        by_keyframe=by_keyframe,
     )
 
 
@@ -506,9 +534,17 @@ def failure_report(
 
     # Ablation: each feature set fitted on the same episodes, judged on the same test episodes
     ablation: list[dict[str, Any]] = []
-    specs = [("default", None, None, None, features)] + [
-        (None, s, c, h, feature_set(s, calibrated=c, heads=h)) for s, c, h in ABLATIONS
-    ]
+    # Two references first: the keyframe index alone (the clock: an episode still running at a
+    # late keyframe has not succeeded yet, which the max risk over a long failing episode
+    # reads) and the default signals without it (what the uncertainty itself knows).
+    specs = [("default", None, None, None, features)]
+    if "keyframe" in features:
+        specs.append((KEYFRAME_ONLY, None, None, None, ("keyframe",)))
+        if len(features) > 1:
+            specs.append(
+                (WITHOUT_KEYFRAME, None, None, None, tuple(f for f in features if f != "keyframe"))
+            )
+    specs += [(None, s, c, h, feature_set(s, calibrated=c, heads=h)) for s, c, h in ABLATIONS]
     for name, signal, calibrated, heads, feats in specs:
         row: dict[str, Any] = {
             "name": name
@@ -527,6 +563,7 @@ def failure_report(
             continue
         row["auroc_first_keyframe"] = _auroc_entry(sc.first, sc.failed, bootstrap, seed)
         row["auroc_episode"] = _auroc_entry(sc.max, sc.failed, bootstrap, seed)
+        row["auroc_still_running"] = _still_running_mean(sc)
         ablation.append(row)
 
     # Selective deployment
@@ -573,11 +610,17 @@ def failure_report(
             "calib_success_rate": float(np.mean([bool(e["success"]) for e in calib_eps]))
             if calib_eps
             else None,
+            # within one task: the pooled AUROC also ranks tasks by their base rates
+            "auroc_first_keyframe": _auroc_entry(te.first[m], te.failed[m], bootstrap, seed),
             "auroc_episode": _auroc_entry(te.max[m], te.failed[m], bootstrap, seed),
         }
     doc: dict[str, Any] = {
         "auroc_first_keyframe": _auroc_entry(te.first, te.failed, bootstrap, seed),
         "auroc_episode": _auroc_entry(te.max, te.failed, bootstrap, seed),
+        "auroc_by_keyframe": [
+            {"keyframe": k, **_auroc_entry(r, f, bootstrap, seed)}
+            for k, (r, f) in sorted(te.by_keyframe.items())
+        ],
         "success_ece": reliability.ece,
         "selective": selective,
         "conformal_sets": [dict(r) for r in (conformal_sets or [])],
@@ -1108,6 +1151,19 @@ def _markdown(doc: Mapping[str, Any]) -> str:
         f"| AUROC, episode (max risk) | {_auc(doc['auroc_episode'])} |",
         f"| ECE of P(success), first keyframe ({s['bins']} bins) | {_f(doc['success_ece'])} |",
         "",
+        "## By keyframe: the episodes still running",
+        "",
+        "An episode that reaches keyframe k has not succeeded before it, so the max risk over a "
+        "long failing episode can rank it by its length alone; the AUROC among the episodes that "
+        "reached keyframe k compares episodes of one length.",
+        "",
+        "| keyframe | episodes running | of which fail | AUROC [95 % CI] |",
+        "|---:|---:|---:|---|",
+        *[
+            f"| {r['keyframe']} | {r['n']} | {r['n_failed']} | {_auc(r)} |"
+            for r in doc.get("auroc_by_keyframe", [])
+        ],
+        "",
         f"## Selective deployment (Learn then Test, delta = {s['delta']:g}, "
         f"{s['selective_risk']} risk)",
         "",
@@ -1128,27 +1184,28 @@ def _markdown(doc: Mapping[str, Any]) -> str:
         "",
         "## Ablation (each row fitted on the same calib episodes)",
         "",
-        "| features | AUROC first keyframe | AUROC episode |",
-        "|---|---|---|",
+        "| features | AUROC first keyframe | AUROC episode | AUROC still running (mean over k >= 1) |",
+        "|---|---|---|---:|",
     ]
     for r in doc["ablation"]:
         if "skipped" in r:
-            lines.append(f"| {r['name']} | skipped | {r['skipped'].split(';')[0]} |")
+            lines.append(f"| {r['name']} | skipped | {r['skipped'].split(';')[0]} | |")
         else:
             lines.append(
-                f"| {r['name']} | {_auc(r['auroc_first_keyframe'])} | {_auc(r['auroc_episode'])} |"
+                f"| {r['name']} | {_auc(r['auroc_first_keyframe'])} | {_auc(r['auroc_episode'])} "
+                f"| {_f(r.get('auroc_still_running'))} |"
             )
     lines += [
         "",
         "## Per task",
         "",
-        "| task | test episodes | test success | AUROC episode |",
-        "|---|---:|---:|---|",
+        "| task | test episodes | test success | AUROC first keyframe | AUROC episode |",
+        "|---|---:|---:|---|---|",
     ]
     for task, r in doc["per_task"].items():
         lines.append(
             f"| {task} | {r['test_episodes']} | {_f(r['test_success_rate'])} | "
-            f"{_auc(r['auroc_episode'])} |"
+            f"{_auc(r.get('auroc_first_keyframe'))} | {_auc(r['auroc_episode'])} |"
         )
     if doc["conformal_sets"]:
         lines += [
