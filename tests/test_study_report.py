@@ -13,14 +13,22 @@ from scipy.stats import binomtest
 
 from uatorchrl.cli import main
 from uatorchrl.errors import ConfigError
-from uatorchrl.evaluation.store import EPISODES_FILE, EpisodeLog, fingerprint, write_run_file
+from uatorchrl.evaluation.store import (
+    EPISODES_FILE,
+    KEYFRAMES_FILE,
+    EpisodeLog,
+    fingerprint,
+    write_run_file,
+)
 from uatorchrl.evaluation.study_report import (
     holm,
+    load_arm,
     parse_arm,
     parse_comparison,
     parse_quality_point,
     parse_variation,
     quality_document,
+    selector_moves,
     study_document,
     variations_document,
 )
@@ -326,3 +334,54 @@ def test_degradation_runs_of_greedy_alone_and_the_success_figure(folders, tmp_pa
     assert main(args) == 0
     assert json.loads(vout.read_text()) == doc
     assert (vout.parent / "success_vs_magnitude.png").stat().st_size > 10_000
+
+
+def _moves_folder(path):
+    """greedy and ua-calibrated on four seeds of one task, with ua's keyframe log: seeds 0 and 2
+    move (0 once, 2 twice), 1 and 3 never do."""
+    seeds = SEEDS[:4]
+    run = _run(["greedy", "ua-calibrated"], seeds=seeds)
+    write_run_file(path, run)
+    ok = {"greedy": [False, True, True, False], "ua-calibrated": [True, True, False, False]}
+    moved = {0: [0.0, 2.0, 0.0], 1: [0.0, 0.0, 0.0], 2: [1.0, 0.0, 2.0], 3: [0.0, 0.0, 0.0]}
+    cm = {0: [0.0, 3.1, 0.0], 1: [0.0] * 3, 2: [1.56, 0.0, 3.0], 3: [0.0] * 3}
+    eps, kfs = EpisodeLog(path / EPISODES_FILE), EpisodeLog(path / KEYFRAMES_FILE)
+    for s in ("greedy", "ua-calibrated"):
+        fp = fingerprint(run, s)
+        for i, seed in enumerate(seeds):
+            tag = {"strategy": s, "fingerprint": fp, "task": TASKS[0], "seed": seed}
+            kfs.write_many(
+                {**tag, "keyframe": k, "moved_voxels": moved[i][k] if s != "greedy" else 0.0,
+                 "moved_cm": cm[i][k] if s != "greedy" else 0.0}
+                for k in range(3)
+            )  # fmt: skip
+            eps.write({**tag, "success": ok[s][i], "keyframes": 3, "planning_failures": 0})
+    eps.close()
+    kfs.close()
+    return path
+
+
+def test_selector_moves_against_hand_counts(tmp_path):
+    folder = _moves_folder(tmp_path / "moves")
+    greedy, _ = load_arm(folder, "greedy")
+    m = selector_moves(folder, "ua-calibrated", greedy)
+    t = m[TASKS[0]]
+    assert (t["episodes"], t["keyframes"], t["moved_keyframes"]) == (4, 12, 3)
+    assert t["moved_cm_mean"] == pytest.approx((3.1 + 1.56 + 3.0) / 3)
+    assert t["moved_cm_median"] == pytest.approx(3.0)
+    # seeds 0 and 2 moved: ua won seed 0, greedy seed 2; the unmoved seeds agree
+    assert t["moved"] == {"episodes": 2, "successes": 1, "baseline_successes": 1, "discordant": 2}
+    assert t["unmoved"] == {
+        "episodes": 2, "successes": 1, "baseline_successes": 1, "discordant": 0
+    }  # fmt: skip
+    assert m["all"] == t
+    # greedy itself never moves
+    assert selector_moves(folder, "greedy", greedy)["all"]["moved_keyframes"] == 0
+    # through the command: every non-baseline arm with a keyframe log
+    out = tmp_path / "study.json"
+    args = [f"arms=[greedy={folder},ua-calibrated={folder}]", "secondary=[]", "bootstrap=200"]
+    assert main(["study", *args, f"out={out}", "temperatures=null"]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["selector_moves"]["ua-calibrated"][TASKS[0]] == t
+    bad = ["study", *args, f"out={out}", "temperatures=null", "moves_baseline=greddy"]
+    assert main(bad) == 2  # a mistyped baseline is an error, not a silent skip

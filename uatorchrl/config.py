@@ -462,6 +462,11 @@ class StudyConfig:
         None,
     )
     tasks: list[str] | None = _help("null: every task an arm ran", None)
+    moves_baseline: str | None = _help(
+        "the arm the selector moves are paired with (study.json's selector_moves: every other "
+        "arm with a keyframe log); null: none",
+        "greedy",
+    )
     temperatures: str | None = _help("temperatures.json for the gain-vs-log-T panel", None)
     variations: list[str] = _help(
         'deployment variations "name@magnitude=<evaluate folder>" (one run per variation and '

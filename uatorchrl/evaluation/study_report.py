@@ -18,7 +18,8 @@ gain against policy quality, on the scenes every snapshot ran).
     {"checkpoint_sha256", "seeds": {"split", "first", "count"},
      "tasks": {task: {arm: {"episodes", "successes"}}},
      "comparisons": [{"a", "b", "role", "pairs", "diff_points", "ci95", "p_mcnemar", "p_holm",
-                      "a_only", "b_only", "per_task": {task: {...}}}]}
+                      "a_only", "b_only", "per_task": {task: {...}}}],
+     "selector_moves": {arm: {task: {...}, "all": {...}}}}   # exploratory, selector_moves()
 
 Examples:
     >>> holm([0.01, 0.04, 0.03])  # sorted 0.01 x 3, 0.03 x 2, 0.04 x 1, made monotone
@@ -40,7 +41,13 @@ import numpy as np
 
 from uatorchrl.errors import ConfigError
 from uatorchrl.evaluation.stats import mcnemar_exact, paired_bootstrap, wilson_interval
-from uatorchrl.evaluation.store import RUN_FILE, current_rows, read_episodes
+from uatorchrl.evaluation.store import (
+    KEYFRAMES_FILE,
+    RUN_FILE,
+    current_rows,
+    read_episodes,
+    read_keyframes,
+)
 
 __all__ = [
     "compare_arms",
@@ -54,6 +61,7 @@ __all__ = [
     "plot_quality_curve",
     "plot_variations",
     "quality_document",
+    "selector_moves",
     "study_document",
     "variations_document",
 ]
@@ -293,6 +301,89 @@ def study_document(
         ),
         "bootstrap": {"resamples": n_boot, "seed": seed, "stratified_by": "task"},
     }
+
+
+def selector_moves(
+    folder: str | os.PathLike,
+    strategy: str,
+    baseline: Arm,
+    tasks: Sequence[str] | None = None,
+) -> dict[str, Any]:
+    """Where the selector moved off the argmax, and what that did, from ``keyframes.jsonl``.
+
+    A keyframe is *moved* when the strategy's chosen voxel is not its own argmax voxel
+    (``moved_voxels > 0``). An episode that never moves executes the argmax at every keyframe,
+    i.e. greedy's actions on greedy's seed, so its outcome must equal the baseline's
+    (``unmoved.discordant`` counts the exceptions and should be 0); the whole paired difference
+    lives in the moved episodes, which is why their success is reported beside the baseline's on
+    the same seeds.
+
+    Args:
+        folder: the strategy's evaluation folder (with its keyframe log).
+        strategy: the strategy whose keyframes are read.
+        baseline: the greedy arm (:func:`load_arm`), paired by ``(task, seed)``.
+        tasks: the tasks reported (default: every task of the strategy's episodes).
+
+    Returns:
+        ``{task: {...}, "all": {...}}``, each with ``episodes`` (paired, with keyframe rows),
+        ``keyframes``, ``moved_keyframes``, ``moved_cm_mean`` / ``moved_cm_median`` (over the
+        moved keyframes; ``None`` if none), ``moved`` and ``unmoved``: ``{"episodes",
+        "successes", "baseline_successes", "discordant"}``.
+
+    Raises:
+        ConfigError: the folder has no keyframe rows for the strategy's episodes.
+
+    Examples:
+        >>> greedy, _ = load_arm("outputs/study", "greedy")  # doctest: +SKIP
+        >>> selector_moves("outputs/study", "ua-calibrated", greedy)["all"]["moved"]  # doctest: +SKIP
+        {'episodes': 412, 'successes': 120, 'baseline_successes': 98, 'discordant': 60}
+    """
+    arm, _ = load_arm(folder, strategy)
+    rows = read_keyframes(Path(folder), list(arm.values()))
+    if not rows:
+        raise ConfigError(
+            f"{Path(folder) / KEYFRAMES_FILE} holds no keyframe of the {strategy!r} episodes: "
+            "selector moves need the keyframe log `uatorchrl evaluate` writes"
+        )
+    by_ep: dict[tuple[str, int], list[dict[str, Any]]] = {}
+    for r in rows:
+        by_ep.setdefault((r["task"], int(r["seed"])), []).append(r)
+    tasks = list(tasks or dict.fromkeys(t for t, _ in arm))
+
+    def part(keys: list[tuple[str, int]]) -> dict[str, int]:
+        a = [int(arm[k]["success"]) for k in keys]
+        b = [int(baseline[k]["success"]) for k in keys]
+        return {
+            "episodes": len(keys),
+            "successes": sum(a),
+            "baseline_successes": sum(b),
+            "discordant": sum(x != y for x, y in zip(a, b)),
+        }
+
+    def summary(keys: list[tuple[str, int]]) -> dict[str, Any]:
+        kf = [r for k in keys for r in by_ep[k]]
+        cm = [float(r["moved_cm"]) for r in kf if float(r["moved_voxels"]) > 0]
+        moved = [k for k in keys if any(float(r["moved_voxels"]) > 0 for r in by_ep[k])]
+        unmoved = [k for k in keys if k not in set(moved)]
+        return {
+            "episodes": len(keys),
+            "keyframes": len(kf),
+            "moved_keyframes": len(cm),
+            "moved_cm_mean": float(np.mean(cm)) if cm else None,
+            "moved_cm_median": float(np.median(cm)) if cm else None,
+            "moved": part(moved),
+            "unmoved": part(unmoved),
+        }
+
+    out: dict[str, Any] = {}
+    every: list[tuple[str, int]] = []
+    for task in tasks:
+        keys = sorted(k for k in arm if k[0] == task and k in baseline and k in by_ep)
+        if keys:
+            out[task] = summary(keys)
+            every += keys
+    out["all"] = summary(every)
+    return out
 
 
 def variations_document(
@@ -630,6 +721,19 @@ def study(cfg) -> dict[str, Any]:
         n_boot=int(cfg.bootstrap),
         seed=int(cfg.seed),
     )
+    base = cfg.moves_baseline
+    if base and (base in arms or base != "greedy"):
+        # exploratory (the plan's "from keyframes.jsonl"): where each arm's selector moved
+        if base not in arms and base != "greedy":  # the default is quietly absent
+            raise ConfigError(
+                f"moves_baseline {base!r} is not an arm; arms: {list(arms)} (null: no moves)"
+            )
+        greedy, _ = load_arm(*arms[base])
+        moves = {}
+        for name, (folder, strategy) in arms.items():
+            if name != base and (Path(folder) / KEYFRAMES_FILE).exists():
+                moves[name] = selector_moves(folder, strategy, greedy, tasks=list(doc["tasks"]))
+        doc["selector_moves"] = moves
     out = _write_json(cfg.out, doc)
     temps = None
     if cfg.temperatures:
