@@ -454,6 +454,10 @@ class ManiSkillKeyframeEnv(EnvBase):
         self._env = cls(
             obs_mode="pointcloud",
             control_mode="pd_joint_pos",
+            # this env's reward is its own success flag; ManiSkill's (normalized_dense for most
+            # tasks) would be computed at every simulation step of a followed path and dropped
+            # (benchmarks/reward_mode.py: the same states, faster keyframe steps)
+            reward_mode="none",
             render_mode=None,
             sim_backend="cpu",
             render_backend=render_backend,
