@@ -193,6 +193,13 @@ def _keyframe_task_class(
         if getattr(self, "_uat_distractors", None):
             _place_distractors(self, _variation_part(self, "distractors"), scene_bounds)
 
+    def get_info(self):
+        # inside a keyframe's path (ManiSkillKeyframeEnv._quiet_steps) nothing reads the
+        # per-step evaluation (grasp checks, contact forces): the env asks success() after it
+        if self._uat_quiet:
+            return dict(elapsed_steps=self.elapsed_steps)
+        return base.get_info(self)
+
     return type(
         f"{base.__name__}Keyframe",
         (base,),
@@ -201,7 +208,9 @@ def _keyframe_task_class(
             "_setup_sensors": setup_sensors,
             "_load_scene": load_scene,
             "_initialize_episode": initialize_episode,
+            "get_info": get_info,
             "_uat_variation": None,
+            "_uat_quiet": False,
         },
     )
 
@@ -523,6 +532,18 @@ class ManiSkillKeyframeEnv(EnvBase):
         return self._env
 
     @contextlib.contextmanager
+    def _quiet_steps(self):
+        """Follow a keyframe's path without what nobody reads at each simulation step: no
+        observation (``obs_mode="none"``) and no task evaluation (``get_info``); the physics is
+        the same (``benchmarks/keyframe_step.py`` checks the simulator state bit for bit)."""
+        env = self._env
+        mode, env._obs_mode, env._uat_quiet = env._obs_mode, "none", True
+        try:
+            yield
+        finally:
+            env._obs_mode, env._uat_quiet = mode, False
+
+    @contextlib.contextmanager
     def _rendering(self):
         """Render sensors only inside this block; low-level steps stay in state mode (fast)."""
         env = self._env
@@ -804,15 +825,16 @@ class ManiSkillKeyframeEnv(EnvBase):
         if ask is not None and bool(ask.any()):
             return self._hand_over()
         p, q, gripper_open, ignore_collisions = self.check_action(tensordict.get("action"))
-        reached = self._move(p, q, ignore_collisions)
-        if reached:
-            planner = self._planner
-            if (planner.gripper_state > 0) != gripper_open:
-                with contextlib.redirect_stdout(io.StringIO()):
-                    if gripper_open:
-                        planner.open_gripper()
-                    else:
-                        planner.close_gripper(gripper_state=self.spec_task.gripper_closed)
+        with self._quiet_steps():
+            reached = self._move(p, q, ignore_collisions)
+            if reached:
+                planner = self._planner
+                if (planner.gripper_state > 0) != gripper_open:
+                    with contextlib.redirect_stdout(io.StringIO()):
+                        if gripper_open:
+                            planner.open_gripper()
+                        else:
+                            planner.close_gripper(gripper_state=self.spec_task.gripper_closed)
         self._keyframe += 1
         success = self.success()
         out = self.observe()
