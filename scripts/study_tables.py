@@ -1,0 +1,113 @@
+"""Markdown tables of a ``study.json`` (``uatorchrl study``) for ``docs/results.md``.
+
+Per task: each strategy's success with its Wilson 95 % interval, the primary paired difference
+(ua-calibrated - greedy) with its bootstrap interval, won / lost pairs and McNemar's p, and from
+``selector_moves`` the share of keyframes the selector moved off the argmax and by how much;
+then every comparison in one line each, Spearman's rank correlation of the gain with greedy's
+success (exploratory), and the selector moves pooled.
+
+Usage::
+
+    python scripts/study_tables.py docs/results/study.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from scipy.stats import spearmanr
+
+
+def _cell(doc: dict, task: str, arm: str) -> str:
+    x = doc["tasks"][task].get(arm)
+    if not x or not x["episodes"]:
+        return "—"
+    lo, hi = x["wilson95"]
+    return f"{100 * x['successes'] / x['episodes']:.1f} [{100 * lo:.0f}, {100 * hi:.0f}]"
+
+
+def _ci(c: dict) -> str:
+    return f"**{c['diff_points']:+.1f}** [{c['ci95'][0]:+.1f}, {c['ci95'][1]:+.1f}]"
+
+
+def tables(doc: dict, a: str = "ua-calibrated", b: str = "greedy") -> str:
+    tasks = list(doc["tasks"])
+    prim = next(c for c in doc["comparisons"] if (c["a"], c["b"]) == (a, b))
+    moves = doc.get("selector_moves", {}).get(a, {})
+    arms = [b] + [x for x in ("ua-uncalibrated", a, "released") if x in doc["arms"] and x != b]
+    out = [
+        f"| task | pairs | {' | '.join(arms)} | {a} - {b} (points) [95 % CI] | won / lost | "
+        "McNemar p | keyframes moved | mean move (cm) |",
+        "|---|---:|" + "---:|" * len(arms) + "---:|---:|---:|---:|---:|",
+    ]
+    gains, greedy = [], []
+    for t in tasks:
+        c = prim["per_task"][t]
+        m = moves.get(t)
+        mv = (
+            f"{100 * m['moved_keyframes'] / m['keyframes']:.0f} % | {m['moved_cm_mean']:.1f}"
+            if m
+            else "— | —"
+        )
+        out.append(
+            f"| {t} | {c['pairs']} | {' | '.join(_cell(doc, t, x) for x in arms)} | {_ci(c)} | "
+            f"{c['a_only']} / {c['b_only']} | {c['p_mcnemar']:.3g} | {mv} |"
+        )
+        gains.append(c["diff_points"])
+        g = doc["tasks"][t][b]
+        greedy.append(g["successes"] / g["episodes"])
+
+    def mean(arm: str) -> str:
+        xs = [doc["tasks"][t][arm] for t in tasks if doc["tasks"][t].get(arm, {}).get("episodes")]
+        return (
+            f"**{100 * sum(x['successes'] / x['episodes'] for x in xs) / len(xs):.1f}**"
+            if xs
+            else "—"
+        )
+
+    m = moves.get("all")
+    mv = (
+        f"{100 * m['moved_keyframes'] / m['keyframes']:.0f} % | {m['moved_cm_mean']:.1f}"
+        if m
+        else "— | —"
+    )
+    out.append(
+        f"| **equal-weight mean** | {prim['pairs']} | {' | '.join(mean(x) for x in arms)} | "
+        f"{_ci(prim)} | {prim['a_only']} / {prim['b_only']} | {prim['p_mcnemar']:.3g} | {mv} |"
+    )
+    out.append("")
+    for c in doc["comparisons"]:
+        seeds = f", first {c['seeds_per_task']} seeds per task" if c.get("seeds_per_task") else ""
+        holm = f", Holm p = {c['p_holm']:.3g}" if c["p_holm"] is not None else ""
+        out.append(
+            f"- {c['a']} - {c['b']} ({c['role']}{seeds}): {c['diff_points']:+.1f} points "
+            f"[{c['ci95'][0]:+.1f}, {c['ci95'][1]:+.1f}], {c['pairs']} pairs, {c['a_only']} won / "
+            f"{c['b_only']} lost, McNemar p = {c['p_mcnemar']:.3g}{holm}"
+        )
+    if len(tasks) > 2:
+        rho = spearmanr(greedy, gains)
+        out.append(
+            f"\nSpearman's rho (greedy success, gain) = {rho.statistic:+.2f}, p = {rho.pvalue:.2f} "
+            f"over {len(tasks)} tasks (exploratory)"
+        )
+    for arm, per in doc.get("selector_moves", {}).items():
+        x = per["all"]
+        out.append(
+            f"- moves of {arm}: {x['moved_keyframes']} of {x['keyframes']} keyframes, mean "
+            f"{x['moved_cm_mean']:.2f} cm, median {x['moved_cm_median']:.2f} cm; episodes that "
+            f"moved: {x['moved']}; that never moved: {x['unmoved']}"
+        )
+    return "\n".join(out)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("study_json")
+    args = p.parse_args()
+    with open(args.study_json) as f:
+        print(tables(json.load(f)))
+
+
+if __name__ == "__main__":
+    main()

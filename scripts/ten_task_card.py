@@ -1,0 +1,207 @@
+"""The model card's ten-task blocks (summary, greedy success per task) from the study's episodes.
+
+Reads the greedy episodes of ``outputs/ten_task/study`` (a task whose study arm is unfinished
+falls back to the screen's 30 seeds, and says so) and of ``outputs/ten_task/screen``, and
+rewrites the blocks between ``<!-- BEGIN TEN_TASK_SUMMARY ... -->`` / ``<!-- END ... -->`` (and
+``TEN_TASK_SUCCESS``) of ``docs/model-card.md``. The shipped six-task model's per-task
+successes on seeds 2,000,000-049 are its model card's table (its own study, every task cut at 10
+keyframes).
+
+Usage::
+
+    python scripts/ten_task_card.py            # print the blocks
+    python scripts/ten_task_card.py --write    # rewrite them in docs/model-card.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import math
+import re
+from pathlib import Path
+
+from uatorchrl.evaluation.stats import wilson_interval
+
+STUDY = Path("outputs/ten_task/study/episodes.jsonl")
+SCREEN = Path("outputs/ten_task/screen/episodes.jsonl")
+CARD = Path("docs/model-card.md")
+SEEDS = 150
+# the shipped six-task model, test seeds 2,000,000-049 (docs/model-card.md, its study)
+SHIPPED = {
+    "PickCube-v1": 36,
+    "PushCube-v1": 39,
+    "PullCube-v1": 47,
+    "StackCube-v1": 26,
+    "PlaceSphere-v1": 21,
+    "LiftPegUpright-v1": 29,
+}
+LEFT_OUT = ("PlugCharger-v1", "PegInsertionSide-v1")
+CUTS = {"PickCube-v1": 6, "PushCube-v1": 6, "PullCube-v1": 6, "StackCube-v1": 8,
+        "PlaceSphere-v1": 8, "LiftPegUpright-v1": 10, "PullCubeTool-v1": 12,
+        "StackPyramid-v1": 16}  # fmt: skip
+
+
+def _greedy(path: Path) -> dict[str, list[dict]]:
+    out = collections.defaultdict(list)
+    for line in path.read_text().splitlines():
+        r = json.loads(line)
+        if r["strategy"] == "greedy":
+            out[r["task"]].append(r)
+    return out
+
+
+def _rate(rows: list[dict]) -> float:
+    return sum(bool(r["success"]) for r in rows) / len(rows)
+
+
+def _mean(g: dict[str, list[dict]], tasks, first: int | None = None) -> tuple[float, float]:
+    """Equal-weight mean (points) and its SE, sqrt(sum p(1-p)/n) / tasks."""
+    ps, vs = [], []
+    for t in tasks:
+        rows = [r for r in g[t] if first is None or r["seed"] < 2_000_000 + first]
+        p = _rate(rows)
+        ps.append(p)
+        vs.append(p * (1 - p) / len(rows))
+    return 100 * sum(ps) / len(ps), 100 * math.sqrt(sum(vs)) / len(ps)
+
+
+def blocks() -> dict[str, str]:
+    study, screen = _greedy(STUDY), _greedy(SCREEN)
+    g, pending = {}, []
+    for t in CUTS:
+        if len(study.get(t, [])) >= SEEDS:
+            g[t] = study[t]
+        else:  # the study's greedy arm is unfinished: the screen's 30 seeds
+            g[t], pending = screen[t], pending + [t]
+    lines = [
+        "| task | greedy success, 150 test seeds | Wilson 95 % | the first 50 seeds | shipped "
+        "six-task model, the same 50 seeds | keyframe limit | mean keyframes | planning failures "
+        "(keyframes) |",
+        "|---|---:|---|---:|---:|---:|---:|---:|",
+    ]
+    for t, rows in g.items():
+        k, n = sum(bool(r["success"]) for r in rows), len(rows)
+        lo, hi = wilson_interval(k, n)
+        f50 = [r for r in rows if r["seed"] < 2_000_050]
+        k50 = sum(bool(r["success"]) for r in f50)
+        label = (
+            f"{t} (the screen's 30 seeds: the study's arm is still running)" if t in pending else t
+        )
+        shipped = f"{SHIPPED[t]}/50 = {2 * SHIPPED[t]} %" if t in SHIPPED else "—"
+        lines.append(
+            f"| {label} | {k}/{n} = **{100 * k / n:.1f} %** | {100 * lo:.1f}-{100 * hi:.1f} % | "
+            f"{k50}/{len(f50)} = {100 * k50 / len(f50):.0f} % | {shipped} | {CUTS[t]} | "
+            f"{sum(r['keyframes'] for r in rows) / n:.1f} | "
+            f"{sum(r['planning_failures'] for r in rows)} |"
+        )
+    for t in LEFT_OUT:
+        k, n = sum(bool(r["success"]) for r in screen[t]), len(screen[t])
+        lo, hi = wilson_interval(k, n)
+        lines.append(
+            f"| {t} (left out) | {k}/{n} (the screen) | {100 * lo:.1f}-{100 * hi:.1f} % | | — | | | |"
+        )
+    a8, a6, a6_50 = _mean(g, list(g)), _mean(g, SHIPPED), _mean(g, SHIPPED, 50)
+    ps = [v / 50 for v in SHIPPED.values()]
+    sh = (100 * sum(ps) / 6, 100 * math.sqrt(sum(p * (1 - p) / 50 for p in ps)) / 6)
+    lines.append(
+        f"| **mean of the eight (equal weight)** | **{a8[0]:.1f} % ± {a8[1]:.1f}** | | | | | | |"
+    )
+    lines.append(
+        f"| **mean of the six old tasks** | **{a6[0]:.1f} % ± {a6[1]:.1f}** | | "
+        f"{a6_50[0]:.1f} % ± {a6_50[1]:.1f} | **{sh[0]:.1f} % ± {sh[1]:.1f}** | | | |"
+    )
+    table = "\n".join(lines)
+
+    def d50(t: str) -> float:
+        return 100 * _rate([r for r in g[t] if r["seed"] < 2_000_050]) - 2 * SHIPPED[t]
+
+    def listed(ts) -> str:
+        return ", ".join(
+            f"{t.removesuffix('-v1')} ({d50(t):+.0f})" for t in sorted(ts, key=d50, reverse=True)
+        )
+
+    order = sorted(g, key=lambda t: _rate(g[t]), reverse=True)
+    per = ", ".join(f"{t.removesuffix('-v1')} {100 * _rate(g[t]):.0f} %" for t in order)
+    diff, cse = a6[0] - sh[0], math.hypot(a6[1], sh[1])
+    note = (
+        "; "
+        + ", ".join(t.removesuffix("-v1") for t in pending)
+        + ": the screen's 30 until the study has run it"
+        if pending
+        else ""
+    )
+    summary = f"""**What it is.** The six-task model's `cpu` actor (1.27 M parameters, 48^3 grid, conv
+decoder), trained by behaviour cloning on all ten registry tasks (800 train demos, 80 per task)
+for 6,000 steps, twice the six-task model's, with its 25 % and 50 % snapshots kept for the
+quality curve (`policy_step1500.pt`, `policy_step3000.pt`). It is the checkpoint of the
+pre-registered study (`docs/results.md`).
+
+**Greedy success** (the study's greedy arm, 150 held-out test seeds per task{note}; table
+below): {per}; PlugCharger and PegInsertionSide 0/30 in the screen, so left out of the study:
+even the experts' own keyframes, quantised to this grid, solve them 1/10 and 0/10 times (below).
+Mean of the eight: {a8[0]:.1f} % ± {a8[1]:.1f}.
+
+**Against the shipped six-task model**, on the six tasks both were trained on: {a6[0]:.1f} % ±
+{a6[1]:.1f} against {sh[0]:.1f} % ± {sh[1]:.1f}, i.e. **{-diff:.1f} points worse, {-diff / cse:.1f} combined
+standard errors** (the issue's bar, "not worse by more than one standard error", is **not
+met**). Per task, on the 50 seeds both ran (points): better on {listed(t for t in SHIPPED if d50(t) > 0)},
+worse on {listed(t for t in SHIPPED if d50(t) < 0)}. The push/pull tasks lose most; they saw about as
+many samples by the end as in the six-task run (~3,000 against ~3,270), so the diagnosis below
+points to interference with PullCubeTool, which shares their cube and their "pull"
+instructions, more than to exposure.
+
+**Decision: beside, not instead of, `checkpoints/policy.pt`.** The default checkpoint stays the
+six-task model: it is the better policy on every task it knows except PickCube and PlaceSphere.
+The ten-task checkpoint ships in `checkpoints/ten_task/` with its calibration
+(`checkpoints/ten_task/calibration/`: temperatures shared and per head, reliability diagrams,
+the sweep's `selector.json`), its snapshots and this card; every recipe takes it with
+`checkpoint=checkpoints/ten_task/policy.pt` (e.g. `make evaluate
+EVAL_ARGS="checkpoint=checkpoints/ten_task/policy.pt
+selector_file=checkpoints/ten_task/calibration/selector.json out=outputs/ten_task_eval"`,
+checked from a fresh clone). It is the study's checkpoint because it has the harder tasks and
+more headroom for selection (offline, its argmax lands within 2 voxels of the expert's on 63 %
+of the calib keyframes of its ten tasks; the six-task model's, on its six, 85 %), not because
+it is the better policy. What would make it the better one: more steps or more push/pull data
+(the loss was still falling slowly), and a finer grid for the insertions."""
+    success = f"""### Greedy success per task (held-out test seeds)
+
+The study's greedy arm (`bash scripts/run_study.sh study`, `outputs/ten_task/study`; test seeds
+2,000,000-2,000,149, never seen in training or calibration), each task cut at twice its
+longest expert demo (the plan's rule), 2 workers; the AMD EPYC 2-core VMs of 2026-12-20/21.
+The two tasks the screen left out: its 30 seeds. Wilson 95 % score intervals; the means weigh
+tasks equally (± the SE of that mean, `sqrt(sum p(1-p)/n) / tasks`). The shipped model's
+column is its own study (seeds 2,000,000-2,000,049, every task cut at 10 keyframes): the same
+scenes, a looser cut for PickCube, PushCube and PullCube (6 here; the shipped model's
+successful episodes took 3-5 keyframes, so the cut costs it little).
+
+{table}
+
+**Left out, and why**: no task of the eight is at 0 %; PlugCharger and PegInsertionSide are
+(0/30 each) and were dropped by the plan's rule before any uncertainty-aware episode. The
+issue allowed "at least eight tasks, saying why": the grid (next section)."""
+    return {"TEN_TASK_SUMMARY": summary, "TEN_TASK_SUCCESS": success}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--write", action="store_true", help="rewrite the blocks in the card")
+    args = p.parse_args()
+    out = blocks()
+    if not args.write:
+        print("\n\n".join(out.values()))
+        return
+    card = CARD.read_text()
+    for name, text in out.items():
+        block = f"<!-- BEGIN {name} (scripts/ten_task_card.py) -->\n{text}\n<!-- END {name} -->"
+        card, n = re.subn(
+            rf"<!-- BEGIN {name} .*?<!-- END {name} -->", lambda _, b=block: b, card, flags=re.S
+        )
+        if n != 1:
+            raise SystemExit(f"{CARD} has no (or more than one) {name} block")
+    CARD.write_text(card)
+
+
+if __name__ == "__main__":
+    main()
