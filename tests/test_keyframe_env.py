@@ -111,7 +111,7 @@ def test_expert_replay_succeeds(env, task, seed):
         assert bool(rollout[-1]["next", "success"])
         assert not rollout["next", "planning_failed"].any()
         # the reward is the success flag; ManiSkill's own is never computed (a dense reward at
-        # every simulation step of a path costs up to 1.6x per keyframe: benchmarks/reward_mode.py)
+        # every simulation step of a path costs up to 1.6x per keyframe: benchmarks/keyframe_step.py)
         assert e._env.unwrapped.reward_mode == "none"
         assert torch.equal(rollout["next", "reward"], rollout["next", "success"].float())
         # the recorded observation before keyframe 0 is what reset returns

@@ -465,7 +465,7 @@ class ManiSkillKeyframeEnv(EnvBase):
             control_mode="pd_joint_pos",
             # this env's reward is its own success flag; ManiSkill's (normalized_dense for most
             # tasks) would be computed at every simulation step of a followed path and dropped
-            # (benchmarks/reward_mode.py: the same states, faster keyframe steps)
+            # (benchmarks/keyframe_step.py: the same states, faster keyframe steps)
             reward_mode="none",
             render_mode=None,
             sim_backend="cpu",
