@@ -34,7 +34,8 @@ Writes under ``out``: ``uncertainty.json`` (the schema below), ``uncertainty.md`
 ``uncertainty.json``::
 
     {"auroc_first_keyframe": {"value", "ci95"}, "auroc_episode": {"value", "ci95"},
-     "auroc_by_keyframe": [{"keyframe", "value", "ci95", "n", "n_failed"}], "success_ece", "selective": [{"epsilon", "delta", "threshold",
+     "auroc_by_keyframe": [{"keyframe", "value", "ci95", "n", "n_failed"}],
+     "success_ece", "selective": [{"epsilon", "delta", "threshold",
      "test_failure_rate_accepted", "test_accepted_share", ...}],
      "conformal_sets": [{"task", "epsilon", "coverage", "n", "mean_set_voxels", ...}],
      "ablation": [...], "per_task": {...}, "counts": {...}, "inputs": {...}, "settings": {...}}

@@ -364,7 +364,8 @@ def selector_moves(
         kf = [r for k in keys for r in by_ep[k]]
         cm = [float(r["moved_cm"]) for r in kf if float(r["moved_voxels"]) > 0]
         moved = [k for k in keys if any(float(r["moved_voxels"]) > 0 for r in by_ep[k])]
-        unmoved = [k for k in keys if k not in set(moved)]
+        moved_set = set(moved)
+        unmoved = [k for k in keys if k not in moved_set]
         return {
             "episodes": len(keys),
             "keyframes": len(kf),
