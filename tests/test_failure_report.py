@@ -251,11 +251,12 @@ def test_model_and_aurocs_match_sklearn(report, folders):
 def test_ablation_grid(report):
     doc, _ = report
     rows = doc["ablation"]
-    assert [r["name"] for r in rows[:3]] == [
-        "default", "keyframe index only", "default without the keyframe index"
+    assert [r["name"] for r in rows[:5]] == [
+        "default", "keyframe index only", "default without the keyframe index",
+        "task prior only", "default + task prior",
     ]  # fmt: skip
-    assert len(rows) == 3 + len(ABLATIONS) == 14
-    assert len({tuple(r["features"]) for r in rows[3:]}) == len(ABLATIONS)
+    assert len(rows) == 5 + len(ABLATIONS) == 16
+    assert len({tuple(r["features"]) for r in rows[5:]}) == len(ABLATIONS)
     by = {r["name"]: r for r in rows}
     assert by["keyframe index only"]["features"] == ["keyframe"]
     assert by["default without the keyframe index"]["features"] == [
@@ -267,11 +268,46 @@ def test_ablation_grid(report):
     assert clock["auroc_first_keyframe"]["value"] == 0.5
     assert abs(clock["auroc_episode"]["value"] - 0.5) < 0.1
     assert clock["auroc_still_running"] == 0.5
+    assert by["task prior only"]["features"] == ["task_prior"]
+    assert by["default + task prior"]["features"] == [*DEFAULT_FEATURES, "task_prior"]
     signal = by["max_prob, raw, translation"]["auroc_episode"]["value"]
     noise = by["neighbourhood_score, raw, translation"]["auroc_episode"]["value"]
     assert signal > 0.75 and abs(noise - 0.5) < 0.15 and signal > noise + 0.15
     for r in rows:
         assert "skipped" not in r and r["auroc_first_keyframe"]["ci95"] is not None
+
+
+def test_task_prior_is_the_fit_episodes_success_rate(report, folders):
+    """The task prior of the ablation: (k + 1) / (n + 2) per task over the calib episodes the
+    predictor is fitted on (not the held-out ones); one value per task, so alone it ranks the
+    test episodes by their task: its AUROC is that of the rate itself (or its mirror, by the
+    sign the fit gives it)."""
+    doc, _ = report
+    calib = folders / "calib"
+    fp = json.loads((calib / "run.json").read_text())["fingerprints"][STRATEGY]
+    ltt = {tuple(e) for e in doc["ltt_episodes"]}
+    ok: dict[str, list[bool]] = {}
+    for line in (calib / EPISODES_FILE).read_text().splitlines():
+        r = json.loads(line)
+        if (
+            r["strategy"] == STRATEGY
+            and r["fingerprint"] == fp
+            and (r["task"], r["seed"]) not in ltt
+        ):
+            ok.setdefault(r["task"], []).append(r["success"])
+    prior = {t: (sum(v) + 1) / (len(v) + 2) for t, v in ok.items()}
+    assert sorted(len(v) for v in ok.values()) == [100, 100]
+    test = folders / "test"
+    fp = json.loads((test / "run.json").read_text())["fingerprints"][STRATEGY]
+    failed, score = [], []
+    for line in (test / EPISODES_FILE).read_text().splitlines():
+        r = json.loads(line)
+        if r["strategy"] == STRATEGY and r["fingerprint"] == fp:
+            failed.append(not r["success"])
+            score.append(-prior[r["task"]])
+    auc = roc_auc_score(failed, score)
+    row = next(r for r in doc["ablation"] if r["name"] == "task prior only")
+    assert min(abs(row["auroc_first_keyframe"]["value"] - a) for a in (auc, 1 - auc)) < 1e-9
 
 
 def test_learn_then_test_threshold_matches_a_direct_call(report, folders):

@@ -13,8 +13,9 @@ data anything is judged on). It
   of a long failing episode can rank it by its length alone: these compare episodes of one
   length), the ECE and the reliability diagram of P(success) at the first keyframe, the same
   AUROCs for an ablation grid (max probability vs entropy vs neighbourhood score; raw vs
-  calibrated; translation only vs all heads; and two references, the keyframe index alone and
-  the default signals without it) and per task;
+  calibrated; translation only vs all heads; two references, the keyframe index alone and the
+  default signals without it; and the task's success rate on the fit episodes, alone and added
+  to the default) and per task;
 * chooses, for every ``epsilon``, the Learn-then-Test risk threshold
   (:func:`~uatorchrl.calibration.selective.learn_then_test`) on the calibration episodes *held
   out from the fit*, and measures on the test episodes the failure rate among the accepted ones
@@ -133,6 +134,11 @@ SELECTIVE_RISKS = ("first", "max")
 
 KEYFRAME_ONLY = "keyframe index only"
 WITHOUT_KEYFRAME = "default without the keyframe index"
+TASK_PRIOR = "task_prior"
+"""The ablation's extra column: the task's success rate ``(k + 1) / (n + 2)`` on the calibration
+episodes the predictor is fitted on (what a deployer knows before the first keyframe)."""
+TASK_PRIOR_ONLY = "task prior only"
+WITH_TASK_PRIOR = "default + task prior"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -326,6 +332,16 @@ def _auroc_entry(risk: np.ndarray, failed: np.ndarray, n_boot: int, seed: int) -
     res = auroc(risk, failed, n_boot=n_boot, seed=seed)
     ci = [_num(res.lo), _num(res.hi)] if n_boot else None
     return {"value": res.auroc, "ci95": ci if ci and None not in ci else None, **entry}
+
+
+def _task_prior(episodes: Sequence[Mapping[str, Any]]) -> dict[str | None, float]:
+    """Per task, its success rate ``(k + 1) / (n + 2)`` over ``episodes``; ``None``: over all
+    (for a task the episodes lack)."""
+    by: dict[str | None, list[bool]] = {None: []}
+    for e in episodes:
+        by.setdefault(e["task"], []).append(bool(e["success"]))
+        by[None].append(bool(e["success"]))
+    return {t: (sum(v) + 1) / (len(v) + 2) for t, v in by.items()}
 
 
 def _still_running_mean(sc: _Scored) -> float | None:
@@ -545,6 +561,14 @@ def failure_report(
             specs.append(
                 (WITHOUT_KEYFRAME, None, None, None, tuple(f for f in features if f != "keyframe"))
             )
+    # and the task itself: its success rate on the fit episodes, a number known before acting
+    prior = _task_prior([e for e, f in zip(calib.episodes, fit_part) if f])
+    for k in (*calib.keyframes, *test.keyframes):
+        k[TASK_PRIOR] = prior.get(k["task"], prior[None])
+    specs += [
+        (TASK_PRIOR_ONLY, None, None, None, (TASK_PRIOR,)),
+        (WITH_TASK_PRIOR, None, None, None, (*features, TASK_PRIOR)),
+    ]
     specs += [(None, s, c, h, feature_set(s, calibrated=c, heads=h)) for s, c, h in ABLATIONS]
     for name, signal, calibrated, heads, feats in specs:
         row: dict[str, Any] = {
