@@ -24,7 +24,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import time
 
@@ -44,7 +43,7 @@ def _env(task: str, arm: str) -> ManiSkillKeyframeEnv:
     if arm == "before":
         base._reward_mode = type(base).SUPPORTED_REWARD_MODES[0]  # the task's default
     if arm in ("before", "no reward"):
-        env._quiet_steps = contextlib.nullcontext  # every simulation step evaluated, observed
+        env.quiet_paths = False  # every simulation step evaluated and observed
     return env
 
 

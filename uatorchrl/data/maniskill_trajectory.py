@@ -631,10 +631,13 @@ def _tracing(env) -> Iterator[_Trace]:
         return obs, rew, terminated, truncated, info
 
     base.reset, base.step = traced_reset, traced_step  # instance attributes shadow the methods
+    # a trajectory file records every step's success and fail flags: evaluate each step
+    quiet, env.quiet_paths = getattr(env, "quiet_paths", False), False
     try:
         yield trace
     finally:
         del base.reset, base.step
+        env.quiet_paths = quiet
 
 
 def _write_tree(group, key: str, tree: Mapping[str, Any]) -> None:

@@ -472,6 +472,9 @@ class ManiSkillKeyframeEnv(EnvBase):
             render_backend=render_backend,
             num_envs=1,
         )
+        # follow keyframe paths without per-step observations and task evaluation; False: every
+        # simulation step is evaluated as ManiSkill's own step would (what a trace records)
+        self.quiet_paths = True
         self._active: Variation | None = None  # the variation of the current episode
         self._camera_poses: list[tuple[np.ndarray, np.ndarray]] | None = None
         self._planner = None
@@ -536,6 +539,9 @@ class ManiSkillKeyframeEnv(EnvBase):
         """Follow a keyframe's path without what nobody reads at each simulation step: no
         observation (``obs_mode="none"``) and no task evaluation (``get_info``); the physics is
         the same (``benchmarks/keyframe_step.py`` checks the simulator state bit for bit)."""
+        if not self.quiet_paths:  # e.g. a trace of every simulation step (ManiSkill export)
+            yield
+            return
         env = self._env
         mode, env._obs_mode, env._uat_quiet = env._obs_mode, "none", True
         try:
