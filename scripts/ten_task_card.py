@@ -28,19 +28,35 @@ STUDY = Path("outputs/ten_task/study/episodes.jsonl")
 SCREEN = Path("outputs/ten_task/screen/episodes.jsonl")
 CARD = Path("docs/model-card.md")
 SEEDS = 150
-# the shipped six-task model, test seeds 2,000,000-049 (docs/model-card.md, its study)
-SHIPPED = {
-    "PickCube-v1": 36,
-    "PushCube-v1": 39,
-    "PullCube-v1": 47,
-    "StackCube-v1": 26,
-    "PlaceSphere-v1": 21,
-    "LiftPegUpright-v1": 29,
-}
+# the shipped six-task model's study: test seeds 2,000,000-049, read from its own card section
+SHIPPED_SECTION = "### Greedy success per task (held-out test seeds, `ManiSkillKeyframeEnv`)"
+SHIPPED_SEEDS = 50
 LEFT_OUT = ("PlugCharger-v1", "PegInsertionSide-v1")
 CUTS = {"PickCube-v1": 6, "PushCube-v1": 6, "PullCube-v1": 6, "StackCube-v1": 8,
         "PlaceSphere-v1": 8, "LiftPegUpright-v1": 10, "PullCubeTool-v1": 12,
         "StackPyramid-v1": 16}  # fmt: skip
+
+
+def shipped_successes(card: str) -> dict[str, int]:
+    """The shipped model's greedy successes per task (of its 50 study seeds), from its card table.
+
+    Examples:
+        >>> shipped_successes(CARD.read_text())["PickCube-v1"]  # from the repository root
+        36
+    """
+    start = card.find(SHIPPED_SECTION)
+    if start < 0:
+        raise SystemExit(f"{CARD} has no section {SHIPPED_SECTION!r} (the shipped model's table)")
+    body = card[start + len(SHIPPED_SECTION) :].split("\n###", 1)[0]
+    out = {}
+    for task, pct in re.findall(r"^\| (\S+-v1) \| \*\*([\d.]+) %", body, flags=re.M):
+        k = float(pct) * SHIPPED_SEEDS / 100
+        if abs(k - round(k)) > 1e-6:
+            raise SystemExit(f"{task}: {pct} % is not a count of {SHIPPED_SEEDS} seeds")
+        out[task] = round(k)
+    if len(out) != 6:
+        raise SystemExit(f"{CARD}: expected the six tasks in {SHIPPED_SECTION!r}, found {out}")
+    return out
 
 
 def _greedy(path: Path) -> dict[str, list[dict]]:
@@ -68,6 +84,7 @@ def _mean(g: dict[str, list[dict]], tasks, first: int | None = None) -> tuple[fl
 
 
 def blocks() -> dict[str, str]:
+    SHIPPED = shipped_successes(CARD.read_text())  # noqa: N806 (a table, read once)
     study, screen = _greedy(STUDY), _greedy(SCREEN)
     g, pending = {}, []
     for t in CUTS:
@@ -89,7 +106,11 @@ def blocks() -> dict[str, str]:
         label = (
             f"{t} (the screen's 30 seeds: the study's arm is still running)" if t in pending else t
         )
-        shipped = f"{SHIPPED[t]}/50 = {2 * SHIPPED[t]} %" if t in SHIPPED else "—"
+        shipped = (
+            f"{SHIPPED[t]}/{SHIPPED_SEEDS} = {100 * SHIPPED[t] / SHIPPED_SEEDS:.0f} %"
+            if t in SHIPPED
+            else "—"
+        )
         lines.append(
             f"| {label} | {k}/{n} = **{100 * k / n:.1f} %** | {100 * lo:.1f}-{100 * hi:.1f} % | "
             f"{k50}/{len(f50)} = {100 * k50 / len(f50):.0f} % | {shipped} | {CUTS[t]} | "
@@ -103,8 +124,8 @@ def blocks() -> dict[str, str]:
             f"| {t} (left out) | {k}/{n} (the screen) | {100 * lo:.1f}-{100 * hi:.1f} % | | — | | | |"
         )
     a8, a6, a6_50 = _mean(g, list(g)), _mean(g, SHIPPED), _mean(g, SHIPPED, 50)
-    ps = [v / 50 for v in SHIPPED.values()]
-    sh = (100 * sum(ps) / 6, 100 * math.sqrt(sum(p * (1 - p) / 50 for p in ps)) / 6)
+    ps = [v / SHIPPED_SEEDS for v in SHIPPED.values()]
+    sh = (100 * sum(ps) / 6, 100 * math.sqrt(sum(p * (1 - p) / SHIPPED_SEEDS for p in ps)) / 6)
     lines.append(
         f"| **mean of the eight (equal weight)** | **{a8[0]:.1f} % ± {a8[1]:.1f}** | | | | | | |"
     )
@@ -115,13 +136,15 @@ def blocks() -> dict[str, str]:
     table = "\n".join(lines)
 
     def d50(t: str) -> float:
-        return 100 * _rate([r for r in g[t] if r["seed"] < 2_000_050]) - 2 * SHIPPED[t]
+        first = [r for r in g[t] if r["seed"] < 2_000_000 + SHIPPED_SEEDS]
+        return 100 * _rate(first) - 100 * SHIPPED[t] / SHIPPED_SEEDS
 
     def listed(ts) -> str:
         return ", ".join(
             f"{t.removesuffix('-v1')} ({d50(t):+.0f})" for t in sorted(ts, key=d50, reverse=True)
         )
 
+    better = " and ".join(t.removesuffix("-v1") for t in SHIPPED if d50(t) >= 0) or "none"
     order = sorted(g, key=lambda t: _rate(g[t]), reverse=True)
     per = ", ".join(f"{t.removesuffix('-v1')} {100 * _rate(g[t]):.0f} %" for t in order)
     diff, cse = a6[0] - sh[0], math.hypot(a6[1], sh[1])
@@ -153,7 +176,7 @@ points to interference with PullCubeTool, which shares their cube and their "pul
 instructions, more than to exposure.
 
 **Decision: beside, not instead of, `checkpoints/policy.pt`.** The default checkpoint stays the
-six-task model: it is the better policy on every task it knows except PickCube and PlaceSphere.
+six-task model: it is the better policy on every task it knows except {better}.
 The ten-task checkpoint ships in `checkpoints/ten_task/` with its calibration
 (`checkpoints/ten_task/calibration/`: temperatures shared and per head, reliability diagrams,
 the sweep's `selector.json`), its snapshots and this card; every recipe takes it with

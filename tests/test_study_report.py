@@ -18,6 +18,7 @@ from uatorchrl.evaluation.store import (
     KEYFRAMES_FILE,
     EpisodeLog,
     fingerprint,
+    keyframe_blocks,
     write_run_file,
 )
 from uatorchrl.evaluation.study_report import (
@@ -375,6 +376,11 @@ def test_selector_moves_against_hand_counts(tmp_path):
         "episodes": 2, "successes": 1, "baseline_successes": 1, "discordant": 0
     }  # fmt: skip
     assert m["all"] == t
+    # the log read once and handed in (as `uatorchrl study` does for arms sharing a folder)
+    ua, _ = load_arm(folder, "ua-calibrated")
+    assert (
+        selector_moves(folder, "ua-calibrated", greedy, arm=ua, blocks=keyframe_blocks(folder)) == m
+    )
     # greedy itself never moves
     assert selector_moves(folder, "greedy", greedy)["all"]["moved_keyframes"] == 0
     # through the command: every non-baseline arm with a keyframe log

@@ -47,6 +47,7 @@ __all__ = [
     "current_rows",
     "fingerprint",
     "read_episodes",
+    "keyframe_blocks",
     "read_keyframes",
     "sha256_file",
     "write_run_file",
@@ -154,12 +155,30 @@ def read_episodes(out: Path) -> list[dict[str, Any]]:
 _EPISODE_ID = ("task", "strategy", "seed", "fingerprint")
 
 
-def read_keyframes(out: Path, episodes: list[dict[str, Any]]) -> list[dict[str, Any]]:
+def keyframe_blocks(out: Path) -> dict[tuple, list[dict[str, Any]]]:
+    """Every episode's last block of keyframe lines in ``<out>/keyframes.jsonl``, by episode id
+    (task, strategy, seed, fingerprint): read it once and pass it to :func:`read_keyframes` when
+    several arms of one folder are read."""
+    blocks: dict[tuple, list[dict[str, Any]]] = {}
+    for r in _read_jsonl(Path(out) / KEYFRAMES_FILE):
+        key = tuple(r.get(k) for k in _EPISODE_ID)
+        if r.get("keyframe") == 0:
+            blocks[key] = []
+        blocks.setdefault(key, []).append(r)
+    return blocks
+
+
+def read_keyframes(
+    out: Path,
+    episodes: list[dict[str, Any]],
+    blocks: dict[tuple, list[dict[str, Any]]] | None = None,
+) -> list[dict[str, Any]]:
     """The keyframe lines of ``episodes`` (e.g. :func:`current_rows`), in their order.
 
     Lines are matched to an episode by task, strategy, seed and fingerprint; when an episode ran
     more than once (it was interrupted before its episode line was written), its last complete
-    block (the lines from its last ``keyframe == 0`` on) is the one returned.
+    block (the lines from its last ``keyframe == 0`` on) is the one returned. ``blocks``
+    (:func:`keyframe_blocks` of ``out``) saves reading the log again.
 
     Examples:
         >>> import tempfile
@@ -172,12 +191,8 @@ def read_keyframes(out: Path, episodes: list[dict[str, Any]]) -> list[dict[str, 
         >>> [(r["keyframe"], r["max_prob"]) for r in read_keyframes(out, [ep])]
         [(0, 0.5), (1, 0.5)]
     """
-    blocks: dict[tuple, list[dict[str, Any]]] = {}
-    for r in _read_jsonl(Path(out) / KEYFRAMES_FILE):
-        key = tuple(r.get(k) for k in _EPISODE_ID)
-        if r.get("keyframe") == 0:
-            blocks[key] = []
-        blocks.setdefault(key, []).append(r)
+    if blocks is None:
+        blocks = keyframe_blocks(out)
     out_rows: list[dict[str, Any]] = []
     for e in episodes:
         block = blocks.get(tuple(e.get(k) for k in _EPISODE_ID), [])

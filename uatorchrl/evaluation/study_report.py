@@ -45,6 +45,7 @@ from uatorchrl.evaluation.store import (
     KEYFRAMES_FILE,
     RUN_FILE,
     current_rows,
+    keyframe_blocks,
     read_episodes,
     read_keyframes,
 )
@@ -308,6 +309,9 @@ def selector_moves(
     strategy: str,
     baseline: Arm,
     tasks: Sequence[str] | None = None,
+    *,
+    arm: Arm | None = None,
+    blocks: dict[tuple, list[dict[str, Any]]] | None = None,
 ) -> dict[str, Any]:
     """Where the selector moved off the argmax, and what that did, from ``keyframes.jsonl``.
 
@@ -323,6 +327,8 @@ def selector_moves(
         strategy: the strategy whose keyframes are read.
         baseline: the greedy arm (:func:`load_arm`), paired by ``(task, seed)``.
         tasks: the tasks reported (default: every task of the strategy's episodes).
+        arm, blocks: the strategy's arm (:func:`load_arm`) and the folder's keyframe blocks
+            (:func:`~uatorchrl.evaluation.store.keyframe_blocks`), when already read.
 
     Returns:
         ``{task: {...}, "all": {...}}``, each with ``episodes`` (paired, with keyframe rows),
@@ -338,8 +344,9 @@ def selector_moves(
         >>> selector_moves("outputs/study", "ua-calibrated", greedy)["all"]["moved"]  # doctest: +SKIP
         {'episodes': 412, 'successes': 120, 'baseline_successes': 98, 'discordant': 60}
     """
-    arm, _ = load_arm(folder, strategy)
-    rows = read_keyframes(Path(folder), list(arm.values()))
+    if arm is None:
+        arm, _ = load_arm(folder, strategy)
+    rows = read_keyframes(Path(folder), list(arm.values()), blocks)
     if not rows:
         raise ConfigError(
             f"{Path(folder) / KEYFRAMES_FILE} holds no keyframe of the {strategy!r} episodes: "
@@ -730,10 +737,16 @@ def study(cfg) -> dict[str, Any]:
                 f"moves_baseline {base!r} is not an arm; arms: {list(arms)} (null: no moves)"
             )
         greedy, _ = load_arm(*arms[base])
-        moves = {}
+        moves, blocks = {}, {}
         for name, (folder, strategy) in arms.items():
             if name != base and (Path(folder) / KEYFRAMES_FILE).exists():
-                moves[name] = selector_moves(folder, strategy, greedy, tasks=list(doc["tasks"]))
+                # one read of each folder's keyframe log (the study's arms share one folder)
+                key = Path(folder).resolve()
+                if key not in blocks:
+                    blocks[key] = keyframe_blocks(Path(folder))
+                moves[name] = selector_moves(
+                    folder, strategy, greedy, tasks=list(doc["tasks"]), blocks=blocks[key]
+                )
         doc["selector_moves"] = moves
     out = _write_json(cfg.out, doc)
     temps = None
