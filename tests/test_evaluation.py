@@ -17,6 +17,7 @@ from uatorchrl.evaluation import (
     plot_success_bars,
     success_rate,
 )
+from uatorchrl.evaluation.plots import _bar_styles
 
 
 def test_success_rate_hand_values():
@@ -127,3 +128,13 @@ def test_plot_success_bars(tmp_path):
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(ValueError, match="empty"):
         plot_success_bars({}, tmp_path / "g.png")
+
+
+def test_bar_styles_are_distinct():
+    # the study's four arms once drew ua-uncalibrated and ua-calibrated+abstain in one blue
+    names = ["greedy", "ua-uncalibrated", "ua-calibrated", "ua-calibrated+abstain", "released",
+             "other", "greedy+abstain"]  # fmt: skip
+    st = _bar_styles(names)
+    assert len({(v["color"], v["hatch"]) for v in st.values()}) == len(names)
+    assert st["greedy"] == {"color": "#7f7f7f", "hatch": None}  # the report's fixed colours
+    assert st["ua-calibrated+abstain"]["color"] == st["ua-calibrated"]["color"]

@@ -10,6 +10,7 @@ Examples:
 
 from __future__ import annotations
 
+import itertools
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -17,6 +18,29 @@ from pathlib import Path
 __all__ = ["plot_success_bars"]
 
 _COLOURS = {"greedy": "#7f7f7f", "ua-uncalibrated": "#1f77b4", "ua-calibrated": "#d62728"}
+# for strategies without a colour of their own (tab10 less the three above)
+_SPARE = ("#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#bcbd22", "#17becf")
+_ABSTAIN = "+abstain"
+
+
+def _bar_styles(strategies: Sequence[str]) -> dict[str, dict[str, str | None]]:
+    """A distinct ``color`` / ``hatch`` per strategy: ``<s>+abstain`` takes ``<s>``'s colour,
+    hatched (it is ``<s>`` with a help request); any other strategy the next spare colour.
+
+    Examples:
+        >>> st = _bar_styles(["greedy", "ua-calibrated", "ua-calibrated+abstain", "released"])
+        >>> st["ua-calibrated+abstain"], st["released"]["color"]
+        ({'color': '#d62728', 'hatch': '//'}, '#2ca02c')
+    """
+    spare = itertools.cycle(_SPARE)
+    colour_of: dict[str, str] = {}
+    styles: dict[str, dict[str, str | None]] = {}
+    for s in strategies:
+        base = s.removesuffix(_ABSTAIN)
+        if base not in colour_of:
+            colour_of[base] = _COLOURS.get(base) or next(spare)
+        styles[s] = {"color": colour_of[base], "hatch": "//" if s != base else None}
+    return styles
 
 
 def plot_success_bars(
@@ -55,6 +79,7 @@ def plot_success_bars(
     if "average" in table:
         x[-1] += 0.5
     fig, ax = plt.subplots(figsize=(max(6.0, 1.3 * len(tasks) + 2), 4.2))
+    styles = _bar_styles(strategies)
     for i, s in enumerate(strategies):
         vals = [100 * table[t].get(s, (np.nan, np.nan))[0] for t in tasks]
         errs = [100 * table[t].get(s, (np.nan, np.nan))[1] for t in tasks]
@@ -65,7 +90,9 @@ def plot_success_bars(
             yerr=errs,
             capsize=3,
             label=s,
-            color=_COLOURS.get(s),
+            color=styles[s]["color"],
+            hatch=styles[s]["hatch"],
+            edgecolor="white" if styles[s]["hatch"] else None,
         )
     ax.set_xticks(x)
     ax.set_xticklabels([t.removesuffix("-v1") for t in tasks], rotation=25, ha="right")
