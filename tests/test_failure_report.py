@@ -185,7 +185,8 @@ def test_model_and_aurocs_match_sklearn(report, folders):
     doc, out = report
     model = json.loads((out / "success_model.json").read_text())
     feats = model["features"]
-    # refit independently: StandardScaler + LogisticRegression, each episode weighing the same
+    # refit independently: StandardScaler + LogisticRegression, each keyframe row weighing the
+    # same (the default weighting)
     ltt = {tuple(e) for e in doc["ltt_episodes"]}
     X, y, groups = [], [], []
     calib = folders / "calib"
@@ -203,10 +204,9 @@ def test_model_and_aurocs_match_sklearn(report, folders):
             y.append(int(ok[key]))
             groups.append(key)
     X, y = np.array(X), np.array(y)
-    counts = {g: groups.count(g) for g in set(groups)}
-    w = np.array([len(groups) / (len(counts) * counts[g]) for g in groups])
+    assert doc["settings"]["weighting"] == "keyframe"
     scaler = StandardScaler().fit(X)
-    clf = LogisticRegression(C=1.0, max_iter=1000).fit(scaler.transform(X), y, sample_weight=w)
+    clf = LogisticRegression(C=1.0, max_iter=1000).fit(scaler.transform(X), y)
 
     def predict(x):
         return clf.predict_proba(scaler.transform(x))[:, 1]
@@ -255,8 +255,14 @@ def test_ablation_grid(report):
         "default", "keyframe index only", "default without the keyframe index",
         "task prior only", "default + task prior",
     ]  # fmt: skip
-    assert len(rows) == 5 + len(ABLATIONS) == 16
-    assert len({tuple(r["features"]) for r in rows[5:]}) == len(ABLATIONS)
+    assert len(rows) == 5 + len(ABLATIONS) + 1 == 17
+    assert len({tuple(r["features"]) for r in rows[5:-1]}) == len(ABLATIONS)
+    # last, the default features fitted with the other weighting, and every row's ECE
+    assert rows[-1]["name"] == "default, the other weighting (episode)"
+    assert rows[-1]["weighting"] == "episode" and rows[-1]["features"] == rows[0]["features"]
+    assert {r["weighting"] for r in rows[:-1]} == {"keyframe"} == {doc["settings"]["weighting"]}
+    assert rows[0]["success_ece"] == doc["success_ece"]
+    assert rows[-1]["auroc_first_keyframe"] != rows[0]["auroc_first_keyframe"]
     by = {r["name"]: r for r in rows}
     assert by["keyframe index only"]["features"] == ["keyframe"]
     assert by["default without the keyframe index"]["features"] == [

@@ -177,7 +177,7 @@ def test_unpenalised_fit_solves_the_score_equations():
     # the MLE of a weighted logistic regression: sum_i w_i (y_i - p_i) [1, x_i] = 0
     kf, eps = _log(80, seed=1)
     data = success_dataset(kf, eps, ("max_prob", "calibrated/entropy"))
-    model = fit_success_predictor(data, C=math.inf)
+    model = fit_success_predictor(data, C=math.inf, weighting="episode")
     counts = np.bincount(data.groups)
     w = 1.0 / counts[data.groups]
     resid = w * (data.success - model.success_probability(data.X))
@@ -212,6 +212,24 @@ def test_episode_weighting_equals_one_row_per_episode():
         grid
     )
     assert np.abs(per_row - short).max() > 0.03
+
+
+def test_keyframe_weighting_shrinks_the_first_keyframe_bias():
+    # successful episodes are short (2-4 keyframes), failing ones long (3-8), as in the study:
+    # weighing episodes equally gives a success's rows more weight than a failure's, which
+    # raises P(success) at the first keyframe above the success rate; rows weighed equally
+    # (the default) less than half as much (here 0.16 and 0.07; a model linear in the keyframe
+    # index cannot remove it all; the ten-task study: 0.655 and 0.467 against 0.367)
+    kf, eps = _log(3000, seed=5)
+    data = success_dataset(kf, eps, ("max_prob", "keyframe"))
+    first = data.keyframe == 0
+    rate = data.success[first].mean()  # one first-keyframe row per episode
+    bias = {}
+    for w in ("keyframe", "episode"):
+        p = fit_success_predictor(data, weighting=w).success_probability(data.X[first])
+        bias[w] = p.mean() - rate
+    assert fit_success_predictor(data).info["weighting"] == "keyframe"
+    assert bias["episode"] > 0.05 and abs(bias["keyframe"]) < bias["episode"] / 2, bias
 
 
 def test_isotonic_matches_sklearn():

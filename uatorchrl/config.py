@@ -550,6 +550,11 @@ class FailureConfig:
     bins: int = _help("reliability bins of P(success)", 10)
     C: float = _help("inverse L2 strength of the logistic regression", 1.0)
     isotonic: bool = _help("recalibrate its probabilities by isotonic regression", False)
+    weighting: str = _help(
+        "row weights of the fit: keyframe (each row, a sample of the episodes still running at "
+        "its keyframe) or episode (each episode 1, spread over its rows)",
+        "keyframe",
+    )
     ltt_holdout: float = _help(
         "share of calib episodes kept out of the fit for the thresholds (0: in-sample)", 0.5
     )

@@ -139,6 +139,7 @@ TASK_PRIOR = "task_prior"
 episodes the predictor is fitted on (what a deployer knows before the first keyframe)."""
 TASK_PRIOR_ONLY = "task prior only"
 WITH_TASK_PRIOR = "default + task prior"
+OTHER_WEIGHTING = "default, the other weighting"  # name prefix; the row says which
 
 
 # ---------------------------------------------------------------------------------------------
@@ -400,12 +401,19 @@ def _rows_of(rollouts: Rollouts, episodes: list[dict[str, Any]]) -> list[dict[st
     return [k for k in rollouts.keyframes if (k["task"], k["seed"]) in ids]
 
 
-def _fit(rollouts: Rollouts, keep: np.ndarray, features: Sequence[str], C: float, isotonic: bool):
+def _fit(
+    rollouts: Rollouts,
+    keep: np.ndarray,
+    features: Sequence[str],
+    C: float,
+    isotonic: bool,
+    weighting: str = "keyframe",
+):
     from uatorchrl.modules.success_predictor import fit_success_predictor, success_dataset
 
     eps = [e for e, k in zip(rollouts.episodes, keep) if k]
     data = success_dataset(_rows_of(rollouts, eps), eps, features)
-    return fit_success_predictor(data, C=C, isotonic=isotonic)
+    return fit_success_predictor(data, C=C, isotonic=isotonic, weighting=weighting)
 
 
 def failure_report(
@@ -421,6 +429,7 @@ def failure_report(
     bins: int = 10,
     C: float = 1.0,
     isotonic: bool = False,
+    weighting: str = "keyframe",
     ltt_holdout: float = 0.5,
     selective_risk: str = "first",
     bound: str = "binomial",
@@ -448,6 +457,9 @@ def failure_report(
         bins: reliability bins of P(success).
         C: inverse L2 strength of the logistic regression.
         isotonic: add the isotonic recalibration of its probabilities.
+        weighting: the fit's row weights, ``"keyframe"`` or ``"episode"``
+            (:func:`~uatorchrl.modules.success_predictor.fit_success_predictor`); the ablation
+            adds the default features fitted with the other one.
         ltt_holdout: share of the calibration episodes of each task kept out of the fit for the
             threshold (0: the same episodes for both; in-sample, no valid certificate).
         selective_risk: the episode risk thresholded: ``"first"`` (before the robot moves:
@@ -507,9 +519,12 @@ def failure_report(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
 
-    def fit(feats: Sequence[str]):
+    if weighting not in ("keyframe", "episode"):
+        raise ConfigError(f"weighting must be 'keyframe' or 'episode', got {weighting!r}")
+
+    def fit(feats: Sequence[str], w: str = weighting):
         try:
-            return _fit(calib, fit_part, feats, C, isotonic)
+            return _fit(calib, fit_part, feats, C, isotonic, w)
         except ValueError as err:
             raise ConfigError(
                 f"cannot fit the success predictor on {calib.folder} ({err}); set features=[...] "
@@ -533,7 +548,8 @@ def failure_report(
         return _certify_only(
             calib, model, lt, fit_part, ltt_part, held, out, locals_for_settings=dict(
                 strategy=strategy, features=features, epsilons=epsilons, delta=delta,
-                bootstrap=bootstrap, bins=bins, C=C, isotonic=isotonic, ltt_holdout=ltt_holdout,
+                bootstrap=bootstrap, bins=bins, C=C, isotonic=isotonic, weighting=weighting,
+                ltt_holdout=ltt_holdout,
                 selective_risk=selective_risk, bound=bound, min_accepted=min_accepted, seed=seed,
             ), conformal_sets=conformal_sets, conformal_inputs=conformal_inputs, figures=figures,
         )  # fmt: skip
@@ -554,7 +570,7 @@ def failure_report(
     # Two references first: the keyframe index alone (the clock: an episode still running at a
     # late keyframe has not succeeded yet, which the max risk over a long failing episode
     # reads) and the default signals without it (what the uncertainty itself knows).
-    specs = [("default", None, None, None, features)]
+    specs: list[tuple[Any, ...]] = [("default", None, None, None, features)]
     if "keyframe" in features:
         specs.append((KEYFRAME_ONLY, None, None, None, ("keyframe",)))
         if len(features) > 1:
@@ -570,7 +586,11 @@ def failure_report(
         (WITH_TASK_PRIOR, None, None, None, (*features, TASK_PRIOR)),
     ]
     specs += [(None, s, c, h, feature_set(s, calibrated=c, heads=h)) for s, c, h in ABLATIONS]
-    for name, signal, calibrated, heads, feats in specs:
+    # the fit's weighting: with "episode" a short (successful) episode's rows weigh more than a
+    # long one's, which shifts P(success) at a given keyframe (ECE below)
+    other = "episode" if weighting == "keyframe" else "keyframe"
+    specs.append((f"{OTHER_WEIGHTING} ({other})", None, None, None, features, other))
+    for name, signal, calibrated, heads, feats, *w in specs:
         row: dict[str, Any] = {
             "name": name
             or f"{signal}, {'calibrated' if calibrated else 'raw'}, "
@@ -579,9 +599,10 @@ def failure_report(
             "calibrated": calibrated,
             "heads": None if heads is None else list(heads),
             "features": list(feats),
+            "weighting": w[0] if w else weighting,
         }
         try:
-            m = model if name == "default" else fit(feats)
+            m = model if name == "default" else fit(feats, row["weighting"])
             sc = te if name == "default" else score(m, test)
         except (ConfigError, ValueError) as err:
             ablation.append({**row, "skipped": str(err)})
@@ -589,6 +610,7 @@ def failure_report(
         row["auroc_first_keyframe"] = _auroc_entry(sc.first, sc.failed, bootstrap, seed)
         row["auroc_episode"] = _auroc_entry(sc.max, sc.failed, bootstrap, seed)
         row["auroc_still_running"] = _still_running_mean(sc)
+        row["success_ece"] = success_reliability(1.0 - sc.first, ~sc.failed, n_bins=bins).ece
         ablation.append(row)
 
     # Selective deployment
@@ -672,6 +694,7 @@ def failure_report(
             bins=bins,
             C=C,
             isotonic=isotonic,
+            weighting=weighting,
             ltt_holdout=ltt_holdout,
             selective_risk=selective_risk,
             bound=bound,
@@ -731,6 +754,7 @@ def _settings(**kw: Any) -> dict[str, Any]:
         "bins": kw["bins"],
         "C": kw["C"] if math.isfinite(kw["C"]) else "inf",
         "isotonic": bool(kw["isotonic"]),
+        "weighting": kw["weighting"],
         "ltt_holdout": float(kw["ltt_holdout"]),
         "selective_risk": kw["selective_risk"],
         "bound": kw["bound"],
@@ -1128,6 +1152,7 @@ def failure(cfg: FailureConfig) -> dict[str, Any]:
         bins=cfg.bins,
         C=cfg.C,
         isotonic=cfg.isotonic,
+        weighting=cfg.weighting,
         ltt_holdout=cfg.ltt_holdout,
         selective_risk=cfg.selective_risk,
         bound=cfg.bound,
@@ -1209,16 +1234,17 @@ def _markdown(doc: Mapping[str, Any]) -> str:
         "",
         "## Ablation (each row fitted on the same calib episodes)",
         "",
-        "| features | AUROC first keyframe | AUROC episode | AUROC still running (mean over k >= 1) |",
-        "|---|---|---|---:|",
+        "| features | AUROC first keyframe | AUROC episode | AUROC still running (mean over k >= 1) "
+        "| ECE of P(success), first keyframe |",
+        "|---|---|---|---:|---:|",
     ]
     for r in doc["ablation"]:
         if "skipped" in r:
-            lines.append(f"| {r['name']} | skipped | {r['skipped'].split(';')[0]} | |")
+            lines.append(f"| {r['name']} | skipped | {r['skipped'].split(';')[0]} | | |")
         else:
             lines.append(
                 f"| {r['name']} | {_auc(r['auroc_first_keyframe'])} | {_auc(r['auroc_episode'])} "
-                f"| {_f(r.get('auroc_still_running'))} |"
+                f"| {_f(r.get('auroc_still_running'))} | {_f(r.get('success_ece'))} |"
             )
     lines += [
         "",

@@ -30,8 +30,15 @@ not of the module: "stop at the first keyframe whose risk exceeds lambda" is the
 that maximum (or the first keyframe's risk, for a decision taken before the robot moves) from
 logged risks. The same per-keyframe rows fit the model and feed those aggregates.
 
-By default each episode weighs 1 in the fit, spread over its keyframes (``weighting="episode"``):
-failing episodes tend to run to the keyframe budget and would otherwise dominate.
+By default every keyframe row weighs the same in the fit (``weighting="keyframe"``): a row of
+keyframe k is a sample of the episodes still running at k, which is the population that
+P(success | this keyframe's signals, k) is about. Weighing each episode 1 instead, spread over its
+rows (``weighting="episode"``), gives a short episode's rows more weight than a long one's; as
+successful episodes are the short ones, it pushes P(success) up: on the ten-task study's 1,200
+test episodes (success rate 0.367; model fitted on 200 calib rollouts) the mean P(success) at
+the first keyframe was 0.655 with episode weights (ECE 0.288) and 0.467 with keyframe weights
+(ECE 0.100), at about the same AUROC (0.576 and 0.570). Keyframe weights do not remove the
+shift entirely (the model is linear in the keyframe index): ``isotonic=True`` reduces it further.
 
 Examples:
     >>> import torch
@@ -442,7 +449,7 @@ def fit_success_predictor(
     C: float = 1.0,
     isotonic: bool = False,
     folds: int = 5,
-    weighting: Weighting = "episode",
+    weighting: Weighting = "keyframe",
     max_iter: int = 1000,
 ) -> SuccessModel:
     """Fit P(success | a keyframe's features) with scikit-learn.
@@ -459,8 +466,8 @@ def fit_success_predictor(
         C: inverse L2 strength (``math.inf``: no penalty).
         isotonic: add the isotonic recalibration.
         folds: folds of the out-of-fold probabilities (``isotonic`` only).
-        weighting: ``"episode"`` (each episode weighs the same, spread over its keyframes) or
-            ``"keyframe"`` (each row weighs the same).
+        weighting: ``"keyframe"`` (each row weighs the same: the default, see the module
+            docstring) or ``"episode"`` (each episode weighs the same, spread over its rows).
         max_iter: lbfgs iterations.
 
     Returns:
