@@ -51,7 +51,7 @@ from uatorchrl.evaluation.evaluate import resolve
 from uatorchrl.evaluation.store import read_episodes
 from uatorchrl.lockstep import BranchingPolicy
 from uatorchrl.modules import TemperatureScaler
-from uatorchrl.policy import STRATEGIES, make_policy
+from uatorchrl.policy import BASE_STRATEGIES, make_policy
 
 SAME = ("success", "keyframes", "planning_failures", "digest")
 ARMS = {
@@ -268,7 +268,7 @@ def main() -> None:
         help="the sweep's choice (the study's selector); null: the default selector",
     )
     p.add_argument("--tasks", nargs="+", default=["PickCube-v1", "PushCube-v1", "StackCube-v1"])
-    p.add_argument("--strategies", nargs="+", default=list(STRATEGIES))
+    p.add_argument("--strategies", nargs="+", default=list(BASE_STRATEGIES))
     p.add_argument("--episodes", type=int, default=25)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--max-keyframes", type=int, default=10)
