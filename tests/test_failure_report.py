@@ -346,6 +346,8 @@ def test_split_checks_and_cli_errors(folders, tmp_path, capsys):
         failure_report(test, test, tmp_path)
     with pytest.raises(ConfigError, match=r"split='calib'.*judged on test rollouts.*test=<dir>"):
         failure_report(calib, calib, tmp_path)
+    with pytest.raises(ConfigError, match="weighting must be 'keyframe' or 'episode'"):
+        failure_report(calib, test, tmp_path, weighting="row")
     with pytest.raises(ConfigError, match="no run.json"):
         load_rollouts(tmp_path, "calib", STRATEGY)
     with pytest.raises(ConfigError, match="holds no 'ua-uncalibrated' episodes"):
@@ -366,7 +368,8 @@ def test_config_defaults_are_the_functions_defaults():
     for name in ("strategy", "epsilons", "delta", "bootstrap", "bins", "C", "isotonic"):
         default = params[name].default
         assert getattr(cfg, name) == (list(default) if isinstance(default, tuple) else default)
-    for name in ("ltt_holdout", "selective_risk", "bound", "min_accepted", "seed", "features"):
+    for name in ("ltt_holdout", "selective_risk", "bound", "min_accepted", "seed", "features",
+                 "weighting"):  # fmt: skip
         assert getattr(cfg, name) == params[name].default
     c, params = ConformalSetsConfig(), inspect.signature(conformal_report).parameters
     assert c.epsilons == list(params["epsilons"].default)
