@@ -377,10 +377,7 @@ def test_selector_moves_against_hand_counts(tmp_path):
     }  # fmt: skip
     assert m["all"] == t
     # the log read once and handed in (as `uatorchrl study` does for arms sharing a folder)
-    ua, _ = load_arm(folder, "ua-calibrated")
-    assert (
-        selector_moves(folder, "ua-calibrated", greedy, arm=ua, blocks=keyframe_blocks(folder)) == m
-    )
+    assert selector_moves(folder, "ua-calibrated", greedy, blocks=keyframe_blocks(folder)) == m
     # greedy itself never moves
     assert selector_moves(folder, "greedy", greedy)["all"]["moved_keyframes"] == 0
     # through the command: every non-baseline arm with a keyframe log

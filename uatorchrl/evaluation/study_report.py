@@ -310,7 +310,6 @@ def selector_moves(
     baseline: Arm,
     tasks: Sequence[str] | None = None,
     *,
-    arm: Arm | None = None,
     blocks: dict[tuple, list[dict[str, Any]]] | None = None,
 ) -> dict[str, Any]:
     """Where the selector moved off the argmax, and what that did, from ``keyframes.jsonl``.
@@ -327,7 +326,7 @@ def selector_moves(
         strategy: the strategy whose keyframes are read.
         baseline: the greedy arm (:func:`load_arm`), paired by ``(task, seed)``.
         tasks: the tasks reported (default: every task of the strategy's episodes).
-        arm, blocks: the strategy's arm (:func:`load_arm`) and the folder's keyframe blocks
+        blocks: the folder's keyframe blocks
             (:func:`~uatorchrl.evaluation.store.keyframe_blocks`), when already read.
 
     Returns:
@@ -344,8 +343,7 @@ def selector_moves(
         >>> selector_moves("outputs/study", "ua-calibrated", greedy)["all"]["moved"]  # doctest: +SKIP
         {'episodes': 412, 'successes': 120, 'baseline_successes': 98, 'discordant': 60}
     """
-    if arm is None:
-        arm, _ = load_arm(folder, strategy)
+    arm, _ = load_arm(folder, strategy)
     rows = read_keyframes(Path(folder), list(arm.values()), blocks)
     if not rows:
         raise ConfigError(
