@@ -33,29 +33,26 @@ from uatorchrl.modules.signals import UncertaintySignals
 from uatorchrl.modules.success_predictor import SuccessModel, SuccessPredictor
 from uatorchrl.modules.temperature import TemperatureScaler
 from uatorchrl.modules.voxelizer import Voxelizer
+from uatorchrl.strategies import (
+    ABSTAIN,
+    BASE_STRATEGIES,
+    STRATEGIES,
+    Strategy,
+    base_strategy,
+    is_abstain,
+)
 
-Strategy = Literal[
-    "greedy",
-    "ua-uncalibrated",
-    "ua-calibrated",
-    "greedy+abstain",
-    "ua-uncalibrated+abstain",
-    "ua-calibrated+abstain",
+# the strategy names live in uatorchrl.strategies (no imports: the reports read them); the
+# policy re-exports them, as its callers import them from here
+__all__ = [
+    "ABSTAIN",
+    "BASE_STRATEGIES",
+    "STRATEGIES",
+    "Strategy",
+    "base_strategy",
+    "is_abstain",
+    "make_policy",
 ]
-BASE_STRATEGIES: tuple[str, ...] = ("greedy", "ua-uncalibrated", "ua-calibrated")
-ABSTAIN = "+abstain"
-STRATEGIES: tuple[str, ...] = BASE_STRATEGIES + tuple(s + ABSTAIN for s in BASE_STRATEGIES)
-
-
-def base_strategy(strategy: str) -> str:
-    """The strategy whose actions ``strategy`` executes: ``"ua-calibrated+abstain"`` ->
-    ``"ua-calibrated"``; a base strategy is its own.
-
-    Examples:
-        >>> base_strategy("ua-calibrated+abstain"), base_strategy("greedy")
-        ('ua-calibrated', 'greedy')
-    """
-    return strategy[: -len(ABSTAIN)] if strategy.endswith(ABSTAIN) else strategy
 
 
 def make_policy(
@@ -112,7 +109,7 @@ def make_policy(
     """
     if strategy not in STRATEGIES:
         raise ValueError(f"unknown strategy {strategy!r}; choose one of {STRATEGIES}")
-    abstain = strategy.endswith(ABSTAIN)
+    abstain = is_abstain(strategy)
     if abstain:
         if success_model is None or help_threshold is None:
             raise ValueError(

@@ -15,12 +15,13 @@ import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+from uatorchrl.strategies import base_strategy
+
 __all__ = ["plot_success_bars"]
 
 _COLOURS = {"greedy": "#7f7f7f", "ua-uncalibrated": "#1f77b4", "ua-calibrated": "#d62728"}
 # for strategies without a colour of their own (tab10 less the three above)
 _SPARE = ("#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#e377c2", "#bcbd22", "#17becf")
-_ABSTAIN = "+abstain"
 
 
 def _bar_styles(strategies: Sequence[str]) -> dict[str, dict[str, str | None]]:
@@ -36,7 +37,7 @@ def _bar_styles(strategies: Sequence[str]) -> dict[str, dict[str, str | None]]:
     colour_of: dict[str, str] = {}
     styles: dict[str, dict[str, str | None]] = {}
     for s in strategies:
-        base = s.removesuffix(_ABSTAIN)
+        base = base_strategy(s)
         if base not in colour_of:
             colour_of[base] = _COLOURS.get(base) or next(spare)
         styles[s] = {"color": colour_of[base], "hatch": "//" if s != base else None}

@@ -44,6 +44,7 @@ from uatorchrl.evaluation.stats import (
 )
 from uatorchrl.evaluation.store import current_rows, read_keyframes
 from uatorchrl.machine import cpu_model, machine_summary
+from uatorchrl.strategies import base_strategy, is_abstain
 
 __all__ = [
     "abstention_summary",
@@ -52,8 +53,6 @@ __all__ = [
     "summarise",
     "video_links",
 ]
-
-_ABSTAIN = "+abstain"  # uatorchrl.policy.ABSTAIN (the report does not import the policy)
 
 
 def summarise(run: dict[str, Any], rows: list[dict[str, Any]], out: Path) -> dict[str, Any]:
@@ -239,9 +238,9 @@ def abstention_summary(
     """
     out: dict[str, Any] = {}
     for s in run["strategies"]:
-        if not s.endswith(_ABSTAIN):
+        if not is_abstain(s):
             continue
-        base = s[: -len(_ABSTAIN)]
+        base = base_strategy(s)
         per_task, pooled = {}, []
         for task in run["tasks"]:
             eps = by.get((task, s), {})

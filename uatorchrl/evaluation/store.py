@@ -38,6 +38,8 @@ import os
 from pathlib import Path
 from typing import Any
 
+from uatorchrl.strategies import ABSTAIN, BASE_STRATEGIES
+
 __all__ = [
     "EPISODES_FILE",
     "KEYFRAMES_FILE",
@@ -70,10 +72,10 @@ FINGERPRINT_KEYS: dict[str, tuple[str, ...]] = {
     ),
 }
 FINGERPRINT_KEYS["ua-calibrated"] = FINGERPRINT_KEYS["ua-uncalibrated"] + ("temperatures_sha256",)
-for _base in ("greedy", "ua-uncalibrated", "ua-calibrated"):
+for _base in BASE_STRATEGIES:
     # the help request: the success model, its threshold and rule, and the temperatures of the
     # calibrated signals it may read
-    FINGERPRINT_KEYS[_base + "+abstain"] = FINGERPRINT_KEYS[_base] + (
+    FINGERPRINT_KEYS[_base + ABSTAIN] = FINGERPRINT_KEYS[_base] + (
         "abstain",
         "signal_temperatures_sha256",
     )
@@ -95,8 +97,8 @@ OPTIONAL_FINGERPRINT_KEYS: dict[str, tuple[str, ...]] = {
     "ua-uncalibrated": ("selector_extra", "variation", "max_keyframes_per_task"),
     "ua-calibrated": ("selector_extra", "variation", "max_keyframes_per_task"),
 }
-for _base in ("greedy", "ua-uncalibrated", "ua-calibrated"):
-    OPTIONAL_FINGERPRINT_KEYS[_base + "+abstain"] = OPTIONAL_FINGERPRINT_KEYS[_base]
+for _base in BASE_STRATEGIES:
+    OPTIONAL_FINGERPRINT_KEYS[_base + ABSTAIN] = OPTIONAL_FINGERPRINT_KEYS[_base]
 """Settings hashed only when set (not ``None``): added after the first results files, so the
 fingerprints of episodes that did not use them stay what they were."""
 
