@@ -216,11 +216,11 @@ stage_failure() {
 }
 
 # The tasks of a variation: kept by the screen, and at least 10 of 20 varied expert episodes
-# that succeed and replay (the plan's expert rule).
+# that succeed and replay (the plan's expert rule; experts.json's rows are '<preset>@1').
 var_tasks() {
   py "import json,sys; kept=sys.argv[2].strip('[]').split(',')
-rows=[r for r in json.load(open(sys.argv[1])) if r['variation'] == sys.argv[3]]
-assert rows, f'no expert rows for {sys.argv[3]}: run the var_experts stage'
+rows=[r for r in json.load(open(sys.argv[1])) if r['variation'] == sys.argv[3] + '@1']
+assert rows, f'no expert rows for {sys.argv[3]} at m = 1: run the var_experts stage'
 ok={r['task'] for r in rows if r['replay_success'] >= 10}
 print('[' + ','.join(t for t in kept if t in ok) + ']')" \
     "$VAR_OUT/experts.json" "$(kept_tasks)" "$1"
@@ -233,8 +233,9 @@ var_temperatures() {
 
 stage_var_experts() {
   mkdir -p "$VAR_OUT"
-  [ -f "$VAR_OUT/experts.json" ] || run "$BIN/python" scripts/variation_experts.py --tasks all \
-    --variations "${PRESETS[@]}" --seeds 20 --json "$VAR_OUT/experts.json"
+  # resumes: the rows already in experts.json (same seeds) are kept, the rest run
+  run "$BIN/python" scripts/variation_experts.py --tasks all --variations "${PRESETS[@]}" \
+    --seeds 20 --workers "$WORKERS" --json "$VAR_OUT/experts.json"
 }
 
 stage_var_degradation() {

@@ -162,7 +162,8 @@ def test_every_stage_is_a_valid_command_wired_to_the_files_before_it(study):
     # the second study: PushCube's experts replay 9 of 20 under distractors (dropped there)
     DROPPED = ("distractors", "PushCube-v1")  # noqa: N806
     rows = [
-        {"variation": v, "task": t, "replay_success": 9 if (v, t) == DROPPED else 15}
+        # the rows as scripts/variation_experts.py writes them: '<preset>@<magnitude>'
+        {"variation": f"{v}@1", "task": t, "replay_success": 9 if (v, t) == DROPPED else 15}
         for v in ("distractors", "camera_shift", "stale_calibration", "depth_noise")
         for t in TASKS
     ]

@@ -7,6 +7,7 @@ Sim tests share the session's PickCube env (``pickcube_env``), switch its variat
 from __future__ import annotations
 
 import contextlib
+import json
 import math
 import pickle
 
@@ -396,3 +397,54 @@ def test_bad_variation_fails_before_the_scene_is_built():
 
     with pytest.raises(KeyError, match="unknown variation preset 'fog'"):
         ManiSkillKeyframeEnv("PickCube-v1", variation="fog")
+
+
+def _experts_script():
+    import importlib.util  # noqa: PLC0415
+    from pathlib import Path  # noqa: PLC0415
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "variation_experts.py"
+    spec = importlib.util.spec_from_file_location("variation_experts", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_the_expert_table_resumes_from_its_json_and_labels_rows_as_the_study_script_reads_them(
+    tmp_path, monkeypatch
+):
+    # scripts/variation_experts.py writes experts.json after every row; a rerun keeps the rows of
+    # the same seeds and runs the rest (scripts/run_study.sh's var_experts stage relies on it)
+    mod = _experts_script()
+    ran = []
+
+    def job(task, variation, seeds, magnitude):
+        ran.append((task, variation))
+        return {"task": task, "variation": mod._label(variation, magnitude), "episodes": len(seeds),
+                "expert_success": 2, "replay_success": 1, "obs_reproduced": 1,
+                "distractors_drawn": 0, "distractors_placed": 0, "distractors_moved_episodes": 0,
+                "seconds": 0.0, "seeds": {s: {"expert": True} for s in seeds}}  # fmt: skip
+
+    monkeypatch.setattr(mod, "_job", job)
+    out = tmp_path / "experts.json"
+    args = ["--tasks", "PickCube-v1", "PushCube-v1", "--seeds", "2", "--json", str(out)]
+    assert mod.main([*args, "--variations", "distractors"]) == 0
+    assert ran == [("PickCube-v1", "distractors"), ("PushCube-v1", "distractors")]
+    rows = json.loads(out.read_text())
+    assert [r["variation"] for r in rows] == ["distractors@1", "distractors@1"]
+    ran.clear()
+    assert mod.main([*args, "--variations", "distractors", "depth_noise"]) == 0
+    assert ran == [("PickCube-v1", "depth_noise"), ("PushCube-v1", "depth_noise")]
+    assert [(r["task"], r["variation"]) for r in json.loads(out.read_text())] == [
+        ("PickCube-v1", "distractors@1"), ("PickCube-v1", "depth_noise@1"),
+        ("PushCube-v1", "distractors@1"), ("PushCube-v1", "depth_noise@1"),
+    ]  # fmt: skip
+    ran.clear()  # other seeds: nothing is reused, and the other rows stay in the file
+    three = ["--tasks", "PickCube-v1", "--seeds", "3", "--json", str(out)]
+    assert mod.main([*three, "--variations", "distractors"]) == 0
+    assert ran == [("PickCube-v1", "distractors")]
+    rows = json.loads(out.read_text())
+    assert [(r["task"], r["variation"], len(r["seeds"])) for r in rows] == [
+        ("PickCube-v1", "distractors@1", 3), ("PickCube-v1", "depth_noise@1", 2),
+        ("PushCube-v1", "distractors@1", 2), ("PushCube-v1", "depth_noise@1", 2),
+    ]  # fmt: skip
