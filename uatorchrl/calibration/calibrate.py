@@ -295,9 +295,12 @@ def _write_tables(rows: list[dict[str, Any]], out: Path, cfg: CalibrateConfig) -
         w.writeheader()
         w.writerows(rows)
     cv_folds = next((r["cv_folds"] for r in rows if r["cv_folds"]), None)
+    # the episodes each task had (cfg.episodes is at most: a folder may hold fewer demos)
+    lo, hi = min(r["episodes"] for r in rows), max(r["episodes"] for r in rows)
+    used = f"{lo}" if lo == hi else f"{lo}-{hi}"
     lines = [
         f"Calibration of `{cfg.checkpoint}` on the `{cfg.split}` split "
-        f"({cfg.episodes} episodes per task), {'per-head' if cfg.per_head else 'shared'} "
+        f"({used} episodes per task), {'per-head' if cfg.per_head else 'shared'} "
         "temperature.",
         "",
         "| task | head | keyframes | T | accuracy | NLL before | NLL after | ECE before | ECE after "
