@@ -111,6 +111,8 @@ def test_online_check_chooses_writes_the_winner_and_resumes(files, tmp_path, mon
     ev = online_check(_cfg(files, tmp_path, "tie_episodes=0.5"))
     assert len(calls) == 1  # every episode was on record: nothing ran again
     assert ev["winner"] == "candidate3"
+    # the evidence names each candidate by all its settings (the sweep's row less its tables)
+    assert ev["candidates"]["candidate3"]["offline"] == ROWS[4]
     chosen = json.loads(files[2].read_text())["chosen"]
     assert chosen == {"tau": 5.0, "distance": "euclidean", "selection": "sparse",
                       "search_size": 20.0, "search_step": 2, "alpha": 1e-6, "top_k": 4000,

@@ -201,9 +201,13 @@ def run_online_check(cfg: OnlineCheckConfig) -> None:
     ev = online_check(cfg)
     for name, c in ev["candidates"].items():
         off = c.get("offline", {})
+        setting = " ".join(
+            f"{k} {off[k]}" for k in ("method", "tau", "distance", "search_size", "beta",
+                                      "temperature_mode") if off.get(k) is not None
+        )  # fmt: skip
         print(
             f"{name:>11}: success {c['success']:.3f}, discordance with greedy "
-            f"{c['discordance_with_greedy']:.3f}  {off.get('method', '')} tau {off.get('tau', '')}"
+            f"{c['discordance_with_greedy']:.3f}  {setting}"
         )
 
 

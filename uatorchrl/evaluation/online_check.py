@@ -238,8 +238,9 @@ def online_check(cfg) -> dict[str, Any]:
         f"{cfg.tie_episodes:g} episode(s) per task go to exact, shared T, smaller tau",
         "candidates": {
             n: {
+                # its settings and offline hit rate (not the per-task tables of the sweep)
                 **(
-                    {"offline": {k: cands[n].get(k) for k in ("method", "tau", "hit_rate")}}
+                    {"offline": {k: v for k, v in cands[n].items() if not isinstance(v, dict)}}
                     if n in cands
                     else {}
                 ),  # fmt: skip
