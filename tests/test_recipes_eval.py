@@ -342,3 +342,9 @@ def test_evaluate_under_a_variation(tiny_checkpoint, tmp_path, capsys, pickcube_
     summary = json.loads((out / "results.json").read_text())["distractors"][TASK]["greedy"]
     assert summary["keyframes"] == 1
     assert summary["argmax_on_distractor"] == kf["argmax_on_distractor"]
+    # the one seed is lured exactly when that keyframe's argmax lay on a distractor
+    ep = json.loads((out / "episodes.jsonl").read_text().splitlines()[-1])
+    assert summary["lured_seeds"] == int(kf["argmax_on_distractor"])
+    split = "success_lured" if kf["argmax_on_distractor"] else "success_not_lured"
+    assert summary[split] == float(ep["success"])
+    assert "lured seeds" in (out / "results.md").read_text()

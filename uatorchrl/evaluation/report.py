@@ -48,6 +48,7 @@ from uatorchrl.strategies import base_strategy, is_abstain
 
 __all__ = [
     "abstention_summary",
+    "distractor_markdown",
     "distractor_summary",
     "markdown_table",
     "summarise",
@@ -119,7 +120,7 @@ def summarise(run: dict[str, Any], rows: list[dict[str, Any]], out: Path) -> dic
     abstention = abstention_summary(run, by)
     # only a run with distractors logs their columns: no keyframe-log read after every block else
     distractors = (
-        distractor_summary(run, read_keyframes(out, current_rows(run, rows)))
+        distractor_summary(run, read_keyframes(out, current_rows(run, rows)), by)
         if (run.get("variation") or {}).get("distractors")
         else {}
     )
@@ -187,6 +188,7 @@ def summarise(run: dict[str, Any], rows: list[dict[str, Any]], out: Path) -> dic
     (out / "results.md").write_text(
         markdown_table(run, table, average, comparisons)
         + abstention_markdown(abstention)
+        + distractor_markdown(distractors)
         + video_links(out)
     )
     plot_table = {
@@ -287,22 +289,42 @@ def _abstention_counts(eps: dict[Any, dict[str, Any]], ref: dict[Any, dict[str, 
     }
 
 
-def distractor_summary(run: dict[str, Any], keyframes: list[dict[str, Any]]) -> dict[str, Any]:
-    """Per task and strategy, how often the argmax and the chosen voxel lay on a distractor.
+def distractor_summary(
+    run: dict[str, Any],
+    keyframes: list[dict[str, Any]],
+    by: dict[tuple[str, str], dict[int, dict[str, Any]]] | None = None,
+) -> dict[str, Any]:
+    """Per task and strategy, how often the argmax and the chosen voxel lay on a distractor, and
+    each strategy's success on the seeds where greedy's argmax did.
 
     Reads the keyframe log's ``argmax_on_distractor`` / ``chosen_on_distractor`` (logged only
-    when the scene has distractors); ``{}`` without them.
+    when the scene has distractors); ``{}`` without them. A seed is *lured* when greedy's argmax
+    lay on a distractor at some keyframe of greedy's episode (the study plan's exploratory
+    split: where the argmax locked onto the wrong object, did the neighbourhood's mass help?).
+
+    Args:
+        run: the run settings (``"tasks"``, ``"strategies"``).
+        keyframes: the keyframe log's current rows.
+        by: ``{(task, strategy): {seed: episode row}}``; with it (and a greedy strategy) each
+            entry also holds ``"lured_seeds"``, ``"success_lured"`` and ``"success_not_lured"``
+            (``None`` where no episode falls in the group).
 
     Returns:
-        ``{task: {strategy: {"keyframes", "argmax_on_distractor", "chosen_on_distractor"}}}``
-        (shares of the keyframes).
+        ``{task: {strategy: {"keyframes", "argmax_on_distractor", "chosen_on_distractor", ...}}}``
+        (shares of the keyframes; success as a share of the group's episodes).
 
     Examples:
-        >>> kfs = [{"task": "T", "strategy": "greedy", "argmax_on_distractor": x,
-        ...         "chosen_on_distractor": x} for x in (1.0, 0.0, 0.0, 1.0)]
-        >>> distractor_summary({"tasks": ["T"], "strategies": ["greedy"]}, kfs)["T"]["greedy"]
-        {'keyframes': 4, 'argmax_on_distractor': 0.5, 'chosen_on_distractor': 0.5}
+        >>> kfs = [{"task": "T", "strategy": "greedy", "seed": s, "argmax_on_distractor": x,
+        ...         "chosen_on_distractor": x} for s, x in ((1, 1.0), (1, 0.0), (2, 0.0), (2, 0.0))]
+        >>> by = {("T", "greedy"): {1: {"success": False}, 2: {"success": True}}}
+        >>> distractor_summary({"tasks": ["T"], "strategies": ["greedy"]}, kfs, by)["T"]["greedy"]
+        {'keyframes': 4, 'argmax_on_distractor': 0.25, 'chosen_on_distractor': 0.25, \
+'lured_seeds': 1, 'success_lured': 0.0, 'success_not_lured': 1.0}
     """
+    lured: dict[str, set[int]] = {}
+    for k in keyframes:
+        if k.get("strategy") == "greedy" and k.get("argmax_on_distractor") == 1.0:
+            lured.setdefault(k["task"], set()).add(int(k["seed"]))
     out: dict[str, Any] = {}
     for task in run["tasks"]:
         for s in run["strategies"]:
@@ -313,17 +335,52 @@ def distractor_summary(run: dict[str, Any], keyframes: list[dict[str, Any]]) -> 
                 and k.get("strategy") == s
                 and k.get("argmax_on_distractor") is not None
             ]
-            if rows:
-                out.setdefault(task, {})[s] = {
-                    "keyframes": len(rows),
-                    "argmax_on_distractor": float(
-                        np.mean([k["argmax_on_distractor"] for k in rows])
-                    ),
-                    "chosen_on_distractor": float(
-                        np.mean([k["chosen_on_distractor"] for k in rows])
-                    ),
-                }
+            if not rows:
+                continue
+            entry = out.setdefault(task, {})[s] = {
+                "keyframes": len(rows),
+                "argmax_on_distractor": float(np.mean([k["argmax_on_distractor"] for k in rows])),
+                "chosen_on_distractor": float(np.mean([k["chosen_on_distractor"] for k in rows])),
+            }
+            if by is not None and "greedy" in run["strategies"]:
+                eps = by.get((task, s), {})
+                on = [int(e["success"]) for x, e in eps.items() if x in lured.get(task, set())]
+                off = [int(e["success"]) for x, e in eps.items() if x not in lured.get(task, set())]
+                entry["lured_seeds"] = len(on)
+                entry["success_lured"] = float(np.mean(on)) if on else None
+                entry["success_not_lured"] = float(np.mean(off)) if off else None
     return out
+
+
+def distractor_markdown(distractors: dict[str, Any]) -> str:
+    """The distractor table of ``results.md`` (empty for a run without distractors)."""
+    if not distractors:
+        return ""
+
+    def pct(x: float | None) -> str:
+        return "-" if x is None else f"{100 * x:.1f}"
+
+    lines = [
+        "",
+        "| task | strategy | keyframes | argmax on a distractor | chosen on a distractor | "
+        "lured seeds | success when lured | success otherwise |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for task, per in distractors.items():
+        for s, d in per.items():
+            lines.append(
+                f"| {task} | {s} | {d['keyframes']} | {pct(d['argmax_on_distractor'])} % | "
+                f"{pct(d['chosen_on_distractor'])} % | {d.get('lured_seeds', '-')} | "
+                f"{pct(d.get('success_lured'))} | {pct(d.get('success_not_lured'))} |"
+            )
+    lines += [
+        "",
+        "Shares of each strategy's keyframes whose argmax / executed voxel lay on a distractor "
+        "(within one voxel diagonal of a distractor point, nearer to it than to any task object); "
+        "a seed is lured when greedy's argmax lay on a distractor at some keyframe of greedy's "
+        "episode; success % of each strategy's episodes on the lured seeds and on the others.",
+    ]
+    return "\n".join(lines) + "\n"
 
 
 def abstention_markdown(abstention: dict[str, Any]) -> str:
