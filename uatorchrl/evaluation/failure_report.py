@@ -68,7 +68,7 @@ import os
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 import torch
@@ -140,6 +140,17 @@ episodes the predictor is fitted on (what a deployer knows before the first keyf
 TASK_PRIOR_ONLY = "task prior only"
 WITH_TASK_PRIOR = "default + task prior"
 OTHER_WEIGHTING = "default, the other weighting"  # name prefix; the row says which
+
+
+class _AblationSpec(NamedTuple):
+    """One row of the ablation: a name, the features it fits on and how it came about."""
+
+    name: str
+    features: tuple[str, ...]
+    signal: str | None = None  # the ABLATIONS grid's rows: which signal, raw or calibrated, heads
+    calibrated: bool | None = None
+    heads: tuple[str, ...] | None = None
+    weighting: str | None = None  # None: the report's own weighting
 
 
 # ---------------------------------------------------------------------------------------------
@@ -570,40 +581,48 @@ def failure_report(
     # Two references first: the keyframe index alone (the clock: an episode still running at a
     # late keyframe has not succeeded yet, which the max risk over a long failing episode
     # reads) and the default signals without it (what the uncertainty itself knows).
-    specs: list[tuple[Any, ...]] = [("default", None, None, None, features)]
+    specs: list[_AblationSpec] = [_AblationSpec("default", features)]
     if "keyframe" in features:
-        specs.append((KEYFRAME_ONLY, None, None, None, ("keyframe",)))
+        specs.append(_AblationSpec(KEYFRAME_ONLY, ("keyframe",)))
         if len(features) > 1:
             specs.append(
-                (WITHOUT_KEYFRAME, None, None, None, tuple(f for f in features if f != "keyframe"))
+                _AblationSpec(WITHOUT_KEYFRAME, tuple(f for f in features if f != "keyframe"))
             )
     # and the task itself: its success rate on the fit episodes, a number known before acting
     prior = _task_prior([e for e, f in zip(calib.episodes, fit_part) if f])
     for k in (*calib.keyframes, *test.keyframes):
         k[TASK_PRIOR] = prior.get(k["task"], prior[None])
     specs += [
-        (TASK_PRIOR_ONLY, None, None, None, (TASK_PRIOR,)),
-        (WITH_TASK_PRIOR, None, None, None, (*features, TASK_PRIOR)),
+        _AblationSpec(TASK_PRIOR_ONLY, (TASK_PRIOR,)),
+        _AblationSpec(WITH_TASK_PRIOR, (*features, TASK_PRIOR)),
     ]
-    specs += [(None, s, c, h, feature_set(s, calibrated=c, heads=h)) for s, c, h in ABLATIONS]
+    specs += [
+        _AblationSpec(
+            f"{s}, {'calibrated' if c else 'raw'}, "
+            + ("translation" if len(h) == 1 else "all heads"),
+            feature_set(s, calibrated=c, heads=h),
+            signal=s,
+            calibrated=c,
+            heads=h,
+        )
+        for s, c, h in ABLATIONS
+    ]
     # the fit's weighting: with "episode" a short (successful) episode's rows weigh more than a
     # long one's, which shifts P(success) at a given keyframe (ECE below)
     other = "episode" if weighting == "keyframe" else "keyframe"
-    specs.append((f"{OTHER_WEIGHTING} ({other})", None, None, None, features, other))
-    for name, signal, calibrated, heads, feats, *w in specs:
+    specs.append(_AblationSpec(f"{OTHER_WEIGHTING} ({other})", features, weighting=other))
+    for sp in specs:
         row: dict[str, Any] = {
-            "name": name
-            or f"{signal}, {'calibrated' if calibrated else 'raw'}, "
-            + ("translation" if len(heads) == 1 else "all heads"),
-            "signal": signal,
-            "calibrated": calibrated,
-            "heads": None if heads is None else list(heads),
-            "features": list(feats),
-            "weighting": w[0] if w else weighting,
+            "name": sp.name,
+            "signal": sp.signal,
+            "calibrated": sp.calibrated,
+            "heads": None if sp.heads is None else list(sp.heads),
+            "features": list(sp.features),
+            "weighting": sp.weighting or weighting,
         }
         try:
-            m = model if name == "default" else fit(feats, row["weighting"])
-            sc = te if name == "default" else score(m, test)
+            m = model if sp.name == "default" else fit(sp.features, row["weighting"])
+            sc = te if sp.name == "default" else score(m, test)
         except (ConfigError, ValueError) as err:
             ablation.append({**row, "skipped": str(err)})
             continue
