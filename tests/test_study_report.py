@@ -325,6 +325,17 @@ def test_degradation_runs_of_greedy_alone_and_the_success_figure(folders, tmp_pa
     assert nominal["average"]["ua-calibrated"]["success_points"] == pytest.approx(
         100 * np.mean([np.mean(list(out["ua-calibrated"][t].values())) for t in TASKS])
     )
+    # the degradation, paired against nominal greedy on the same seeds, by hand
+    assert "against_nominal" not in nominal
+    (d,) = one["against_nominal"]
+    assert d["arm"] == "greedy" and d["pairs"] == 3 * len(SEEDS)
+    by_hand = [np.mean([draws[1.0][t][s] - out["greedy"][t][s] for s in SEEDS]) for t in TASKS]
+    assert d["diff_points"] == pytest.approx(100 * np.mean(by_hand))
+    assert d["per_task"]["PushCube-v1"]["diff_points"] == pytest.approx(100 * by_hand[1])
+    worse = sum(out["greedy"][t][s] and not draws[1.0][t][s] for t in TASKS for s in SEEDS)
+    better = sum(draws[1.0][t][s] and not out["greedy"][t][s] for t in TASKS for s in SEEDS)
+    assert (d["a_only"], d["b_only"]) == (better, worse)
+    assert d["p_mcnemar"] == pytest.approx(binomtest(better, better + worse).pvalue)
     # through the command: a greedy-only folder is taken as such, and the figure is written
     vout = tmp_path / "v" / "variations.json"
     args = ["study", f"arms=[greedy={root / 'main'},ua-calibrated={root / 'main'}]",

@@ -412,10 +412,18 @@ def variations_document(
     Returns:
         ``{"variations": [{"name", "magnitude", "tasks": {task: {arm: {"episodes",
         "successes"}}}, "average": {arm: {"success_points", "ci95"}}, "comparisons": [{"a",
-        "b", "pairs", "diff_points", "ci95", "p_mcnemar"}]}]}``; ``average`` is the
-        equal-weight mean over tasks with a stratified bootstrap 95 % interval.
+        "b", "pairs", "diff_points", "ci95", "p_mcnemar"}], "against_nominal": [{"arm",
+        "pairs", "diff_points", "ci95", "p_mcnemar", "per_task"}]}]}``; ``average`` is the
+        equal-weight mean over tasks with a stratified bootstrap 95 % interval;
+        ``against_nominal`` (a varied entry, when a nominal one is given) is each arm's varied
+        - nominal success on the seeds both ran (the degradation, paired: a seed's varied scene
+        is its nominal scene changed).
     """
     out = []
+    nominal = next((e for e in entries if e["name"] == "nominal"), None)
+    nominal_arms = (
+        {n: load_arm(f, s)[0] for n, (f, s) in nominal["arms"].items()} if nominal else {}
+    )
     for e in entries:
         loaded = {n: load_arm(f, s)[0] for n, (f, s) in e["arms"].items()}
         ts = tasks or list(dict.fromkeys(t for arm in loaded.values() for t, _ in arm))
@@ -432,10 +440,16 @@ def variations_document(
             {k: v for k, v in c.items() if k not in ("role", "p_holm")}
             for c in _comparisons(loaded, ts, here, (), n_boot, seed)
         ]
-        out.append(
-            {"name": e["name"], "magnitude": e["magnitude"], "tasks": table, "average": average,
-             "comparisons": comps}
-        )  # fmt: skip
+        entry = {"name": e["name"], "magnitude": e["magnitude"], "tasks": table,
+                 "average": average, "comparisons": comps}  # fmt: skip
+        if e is not nominal and nominal_arms:
+            entry["against_nominal"] = [
+                {"arm": n, **{k: v for k, v in c.items() if k not in ("se_points", "n_tasks")}}
+                for n in loaded
+                if n in nominal_arms
+                for c in [compare_arms(loaded[n], nominal_arms[n], ts, n_boot=n_boot, seed=seed)]
+            ]
+        out.append(entry)
     return {"variations": out}
 
 
