@@ -28,6 +28,7 @@
 #   var_degradation  greedy on the first 30 test seeds under each preset at m = 0.5, 1, 2
 #   var_choose       the second variation: the preset (not distractors) that hurts greedy most
 #   var_calib_demos, var_calibrate, var_sweep, var_online   choosing on the variation's calib data
+#                    (the online check also runs the released setting: docs/study-plan.md "Changes")
 #   var_study        greedy, ua-uncalibrated, ua-calibrated on 100 varied test seeds per task
 #   var_report       docs/results/variations.json and success_vs_magnitude.png
 # The var_* stages from var_calib_demos on take VARIATION (default distractors); run them again
@@ -294,7 +295,7 @@ stage_var_online() {
   run "$U" online-check checkpoint="$CKPT" selector_file="$c/selector.json" \
     temperatures="$c/temperatures.json" per_head_temperatures="$c/per_head/temperatures.json" \
     "tasks=$(var_tasks "$VARIATION")" variation.preset="$VARIATION" workers="$WORKERS" \
-    max_keyframes_per_task="$CUTS" out="$VAR_OUT/$VARIATION/online_check"
+    max_keyframes_per_task="$CUTS" include_released=true out="$VAR_OUT/$VARIATION/online_check"
 }
 
 stage_var_study() {

@@ -162,3 +162,29 @@ def test_online_check_under_a_variation_runs_varied_envs_and_keeps_its_own_recor
     assert len(calls) == 2  # the varied episodes resume
     with pytest.raises(ConfigError, match="variation"):
         online_check(_cfg(files, tmp_path, "variation.preset=fog"))
+
+
+def test_include_released_adds_the_authors_setting_whatever_its_offline_rank(
+    files, tmp_path, monkeypatch
+):
+    calls = []
+    monkeypatch.setattr(branching, "run_branching", _fake_branching(calls))
+    ev = online_check(_cfg(files, tmp_path, "top=1", "include_released=true", "tie_episodes=0.5"))
+    assert set(ev["candidates"]) == {"greedy", "candidate1", "released"}
+    assert ev["candidates"]["released"]["offline"] == ROWS[4]  # the sweep's row, hit rate kept
+    assert ev["winner"] == "released"  # one episode per task ahead, beyond a 0.5 tie margin
+    chosen = json.loads(files[2].read_text())["chosen"]
+    assert chosen["selection"] == "sparse" and chosen["tau"] == 5.0 and chosen["top_k"] == 4000
+    # already among the top candidates: not run twice
+    ev = online_check(_cfg(files, tmp_path, "top=3", "include_released=true"))
+    assert set(ev["candidates"]) == {"greedy", "candidate1", "candidate2", "candidate3"}
+    # a sweep that did not score it: the setting alone, with the shared T
+    files[2].write_text(json.dumps({"candidates": ROWS[:4]}))
+    n = len(calls)
+    ev = online_check(_cfg(files, tmp_path, "top=1", "include_released=true"))
+    rel = ev["candidates"]["released"]["offline"]
+    assert (
+        rel["method"] == "sparse" and rel["temperature_mode"] == "shared" and "hit_rate" not in rel
+    )
+    # every episode was on record from the first call (the fingerprint is the settings)
+    assert len(calls) == n

@@ -177,7 +177,8 @@ def test_every_stage_is_a_valid_command_wired_to_the_files_before_it(study):
         var / "degradation" / "depth_noise@1" / "results.json",
         {"per_task": {"PickCube-v1": {"greedy": {"success": 20 / 30}}}},
     )
-    res = run("var_degradation", "var_choose", "var_calib_demos", "var_calibrate", "var_study")
+    res = run("var_degradation", "var_choose", "var_calib_demos", "var_calibrate", "var_online",
+              "var_study")  # fmt: skip
     assert res.returncode == 0, res.stderr
     assert (var / "second_variation").read_text() == "camera_shift"
     by_out = {_args(c).get("out"): c for c in commands()}
@@ -186,6 +187,9 @@ def test_every_stage_is_a_valid_command_wired_to_the_files_before_it(study):
     assert (
         _args(by_out[f"{var}/degradation/camera_shift@1"])["tasks"] == "[PickCube-v1,PushCube-v1]"
     )
+    vo = _args(by_out[f"{var}/distractors/online_check"])
+    assert vo["include_released"] == "true" and vo["variation.preset"] == "distractors"
+    assert vo["selector_file"] == f"{cal}/distractors/selector.json"
     vs = _args(by_out[f"{var}/distractors/study"])
     assert vs["tasks"] == "[PickCube-v1]" and vs["variation.preset"] == "distractors"
     assert vs["selector_file"] == f"{cal}/distractors/selector.json"

@@ -417,6 +417,11 @@ class OnlineCheckConfig:
         "per-head temperatures, for per_head candidates (uatorchrl calibrate per_head=true)", None
     )
     top: int = _help("how many of the best offline candidates run online", 4)
+    include_released: bool = _help(
+        "also run the authors' released setting (sweep RELEASED, shared T), whatever its "
+        "offline rank",
+        False,
+    )
     tasks: list[str] | None = _help("null: the checkpoint's tasks", None)
     split: str = _help("seed split (calib only: test seeds never choose)", "calib")
     seed_offset: int = _help("first seed inside the split (past the calibration demos')", 500)

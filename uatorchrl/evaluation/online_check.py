@@ -2,7 +2,8 @@
 
 The sweep (:mod:`uatorchrl.calibration.sweep`) ranks selector settings by an offline proxy (the
 selected voxel within 2 voxels of the expert's on held-out calibration keyframes).
-:func:`online_check` runs the ``top`` best of them, and greedy, as ``ua-calibrated`` policies on
+:func:`online_check` runs the ``top`` best of them (and with ``include_released`` the authors'
+released setting, whatever its offline rank), and greedy, as ``ua-calibrated`` policies on
 ``episodes`` seeds per task of the ``calib`` split (from ``seed_offset``: seeds no calibration
 demo used), all in one branching run (:func:`~uatorchrl.evaluation.branching.run_branching`: the
 candidates share an episode until their actions differ), and chooses by success:
@@ -44,7 +45,14 @@ import numpy as np
 from uatorchrl.errors import ConfigError
 from uatorchrl.evaluation.evaluate import SELECTOR_FILE_EXTRAS
 
-__all__ = ["candidate_settings", "choose_online", "online_check", "paper_rank", "top_candidates"]
+__all__ = [
+    "candidate_settings",
+    "choose_online",
+    "online_check",
+    "paper_rank",
+    "released_candidate",
+    "top_candidates",
+]
 
 _SELECTOR_KEYS = ("search_size", *SELECTOR_FILE_EXTRAS)
 
@@ -72,6 +80,30 @@ def top_candidates(selector: Mapping[str, Any], top: int) -> list[dict[str, Any]
         )
     order = sorted(range(len(rows)), key=lambda i: (-round(rows[i]["hit_rate"], 6), i))
     return [rows[i] for i in order[:top]]
+
+
+def _is_released(c: Mapping[str, Any]) -> bool:
+    from uatorchrl.calibration.sweep import RELEASED
+
+    return (
+        all(c.get(k) == v for k, v in RELEASED.items())
+        and (c.get("temperature_mode") or "shared") == "shared"
+    )
+
+
+def released_candidate(selector: Mapping[str, Any]) -> dict[str, Any]:
+    """The authors' released setting on the shared T as an online candidate: the sweep's row
+    for it (with its offline hit rate) if the sweep scored it (``sweep released=true``), else
+    the setting alone.
+
+    Examples:
+        >>> released_candidate({"candidates": []})["tau"], released_candidate({})["top_k"]
+        (5.0, 4000)
+    """
+    from uatorchrl.calibration.sweep import RELEASED
+
+    row = next((r for r in selector.get("candidates", []) if _is_released(r)), None)
+    return dict(row) if row is not None else {**RELEASED, "temperature_mode": "shared"}
 
 
 def candidate_settings(c: Mapping[str, Any]) -> dict[str, Any]:
@@ -160,6 +192,9 @@ def online_check(cfg) -> dict[str, Any]:
         raise ConfigError(f"selector file {sel_path} not found; run `uatorchrl sweep` first")
     selector = json.loads(sel_path.read_text())
     cands = {f"candidate{i + 1}": c for i, c in enumerate(top_candidates(selector, cfg.top))}
+    if cfg.include_released and not any(_is_released(c) for c in cands.values()):
+        # a fixed candidate, whatever its offline rank (the offline proxy can rank it wrongly)
+        cands["released"] = released_candidate(selector)
     temps: dict[str, str | None] = {
         "shared": cfg.temperatures,
         "per_head": cfg.per_head_temperatures,
