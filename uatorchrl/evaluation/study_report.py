@@ -425,7 +425,11 @@ def variations_document(
         {n: load_arm(f, s)[0] for n, (f, s) in nominal["arms"].items()} if nominal else {}
     )
     for e in entries:
-        loaded = {n: load_arm(f, s)[0] for n, (f, s) in e["arms"].items()}
+        loaded = (
+            nominal_arms
+            if e is nominal
+            else {n: load_arm(f, s)[0] for n, (f, s) in e["arms"].items()}
+        )  # the nominal folder is read once
         ts = tasks or list(dict.fromkeys(t for arm in loaded.values() for t, _ in arm))
         table = {
             t: {n: {k: v for k, v in c.items() if k != "wilson95"} for n, c in row.items()}
