@@ -30,7 +30,8 @@
 #   var_calib_demos, var_calibrate, var_sweep, var_online   choosing on the variation's calib data
 #                    (the online check also runs the released setting: docs/study-plan.md "Changes")
 #   var_study        greedy, ua-uncalibrated, ua-calibrated on 100 varied test seeds per task
-#   var_report       docs/results/variations.json and success_vs_magnitude.png
+#   var_report       the second study's analysis (docs/results/distractors/study.json, its
+#                    gain_per_task.png), docs/results/variations.json, success_vs_magnitude.png
 # The var_* stages from var_calib_demos on take VARIATION (default distractors); run them again
 # with VARIATION=$(cat outputs/ten_task/variations/second_variation) if var_choose names one.
 # Environment: CKPT, CAL, OUT, RESULTS (below), NICE (default 0), WORKERS (collector workers,
@@ -306,8 +307,22 @@ stage_var_study() {
 }
 
 stage_var_report() {
-  # the studied variations' own runs at m = 1 (their first 30 seeds are the degradation's)
-  local specs="nominal@0=$OUT/study," p m
+  # The second study's registered analysis (docs/study-plan.md, "Second study"): under
+  # distractors ua-calibrated - greedy (primary), ua-uncalibrated - greedy and ua-calibrated -
+  # ua-uncalibrated (Holm), and the second variation's ua-calibrated - greedy if var_choose named
+  # one (in the Holm family) -> $RESULTS/distractors/study.json and gain_per_task.png beside it.
+  local d="$VAR_OUT/distractors/study" second="" p m
+  local arms="greedy=$d,ua-calibrated=$d,ua-uncalibrated=$d"
+  local secondary="ua-uncalibrated vs greedy,ua-calibrated vs ua-uncalibrated"
+  [ -f "$VAR_OUT/second_variation" ] && second=$(cat "$VAR_OUT/second_variation")
+  if [ -n "$second" ]; then
+    arms+=",greedy@$second=$VAR_OUT/$second/study:greedy"
+    arms+=",ua-calibrated@$second=$VAR_OUT/$second/study:ua-calibrated"
+    secondary+=",ua-calibrated@$second vs greedy@$second"
+  fi
+  # variations.json: every preset and magnitude; a studied variation's m = 1 entry is its own
+  # study run (its first 30 seeds are the degradation's)
+  local specs="nominal@0=$OUT/study,"
   for p in "${PRESETS[@]}"; do
     for m in "${MAGNITUDES[@]}"; do
       if [ "$m" = 1 ] && [ -d "$VAR_OUT/$p/study" ]; then
@@ -317,8 +332,9 @@ stage_var_report() {
       fi
     done
   done
-  run "$U" study "arms=[greedy=$OUT/study,ua-calibrated=$OUT/study]" "secondary=[]" \
-    out="$VAR_OUT/nominal_study.json" "variations=[${specs%,}]" \
+  run "$U" study "arms=[$arms]" "secondary=[$secondary]" \
+    temperatures="$(CAL="$CAL/distractors" winner_temperatures)" \
+    out="$RESULTS/distractors/study.json" "variations=[${specs%,}]" \
     "variation_comparisons=[ua-calibrated vs greedy,ua-uncalibrated vs greedy,ua-calibrated vs ua-uncalibrated]" \
     variations_out="$RESULTS/variations.json"
 }

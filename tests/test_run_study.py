@@ -177,6 +177,8 @@ def test_every_stage_is_a_valid_command_wired_to_the_files_before_it(study):
         var / "degradation" / "depth_noise@1" / "results.json",
         {"per_task": {"PickCube-v1": {"greedy": {"success": 20 / 30}}}},
     )
+    # the variation's online winner, with shared T
+    _write(cal / "distractors" / "selector.json", {"chosen": {"temperature_mode": "shared"}})
     res = run("var_degradation", "var_choose", "var_calib_demos", "var_calibrate", "var_online",
               "var_study")  # fmt: skip
     assert res.returncode == 0, res.stderr
@@ -193,7 +195,31 @@ def test_every_stage_is_a_valid_command_wired_to_the_files_before_it(study):
     vs = _args(by_out[f"{var}/distractors/study"])
     assert vs["tasks"] == "[PickCube-v1]" and vs["variation.preset"] == "distractors"
     assert vs["selector_file"] == f"{cal}/distractors/selector.json"
+    assert vs["temperatures"] == f"{cal}/distractors/temperatures.json"
     assert _args(by_out["data/demos_distractors"])["variation.preset"] == "distractors"
+
+    # the report: the registered family, the second variation's comparison in it, and every
+    # preset x magnitude, a studied variation's m = 1 entry from its own study run
+    (var / "distractors" / "study").mkdir(parents=True)
+    res = run("var_report")
+    assert res.returncode == 0, res.stderr
+    (rep,) = commands()
+    rep = _args(rep)
+    d, c = f"{var}/distractors/study", f"{var}/camera_shift/study"
+    assert rep["out"] == f"{p['RESULTS']}/distractors/study.json"
+    assert rep["arms"] == (
+        f"[greedy={d},ua-calibrated={d},ua-uncalibrated={d},greedy@camera_shift={c}:greedy,"
+        f"ua-calibrated@camera_shift={c}:ua-calibrated]"
+    )
+    assert rep["secondary"] == (
+        "[ua-uncalibrated vs greedy,ua-calibrated vs ua-uncalibrated,"
+        "ua-calibrated@camera_shift vs greedy@camera_shift]"
+    )
+    assert rep["temperatures"] == f"{cal}/distractors/temperatures.json"
+    specs = rep["variations"].strip("[]").split(",")
+    assert specs[0] == f"nominal@0={out}/study" and len(specs) == 1 + 4 * 3
+    assert f"distractors@1={d}" in specs  # camera_shift has no study folder here
+    assert f"camera_shift@1={var}/degradation/camera_shift@1" in specs
 
     # a mistyped key anywhere fails the stage with the schema's message
     (p["BIN"] / "uatorchrl").write_text(
