@@ -70,7 +70,15 @@ run() {
   nice -n "$NICE" "$@"
 }
 
-py() { "$BIN/python" -c "$@"; }
+# A check that fails stops the whole script: most run inside "$(...)" as a command's argument,
+# where set -e does not look (an empty tasks= would mean every task), so it signals the script.
+py() {
+  "$BIN/python" -c "$@" || {
+    echo "run_study.sh: stopped, the check above failed" >&2
+    kill -TERM $$
+    exit 1
+  }
+}
 
 # The online winner's temperatures (shared or per-head, as it was chosen with).
 winner_temperatures() {

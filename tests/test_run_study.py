@@ -96,6 +96,17 @@ def test_the_policy_stage_refuses_an_unfinished_run_and_copies_a_finished_one(st
     assert res.returncode != 0 and "policy_step1500.pt is in neither" in res.stderr
 
 
+def test_a_failed_check_stops_the_script_before_its_command_runs(study):
+    # kept_tasks runs inside "$(...)", where set -e does not look: without the screen's results
+    # the calib rollouts would otherwise run with tasks= (null: every task of the checkpoint)
+    run, commands, p = study
+    _write(p["CAL"] / "selector.json", {"chosen": {"temperature_mode": "shared"}})
+    res = run("calib_rollouts", "calibrate")
+    assert commands() == []  # neither the rollouts nor the later stage's calibrate ran
+    assert res.returncode != 0
+    assert "screen/results.json" in res.stderr and "the check above failed" in res.stderr
+
+
 def test_every_stage_is_a_valid_command_wired_to_the_files_before_it(study):
     run, commands, p = study
     cal, out, var = p["CAL"], p["OUT"], p["OUT"] / "variations"
