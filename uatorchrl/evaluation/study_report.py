@@ -58,6 +58,7 @@ __all__ = [
     "parse_comparison",
     "parse_variation",
     "parse_quality_point",
+    "label_offsets",
     "plot_gain_per_task",
     "plot_quality_curve",
     "plot_variations",
@@ -611,6 +612,54 @@ def plot_quality_curve(
     return _save_figure(fig, path, footnote, bottom=0.03)
 
 
+def label_offsets(
+    x: Sequence[float],
+    y: Sequence[float],
+    names: Sequence[str],
+    xlim: tuple[float, float] | None = None,
+    ylim: tuple[float, float] | None = None,
+) -> list[tuple[int, int, str]]:
+    """Where each point's label goes (offset in points and alignment), so that labels of nearby
+    points do not overlap: each takes the first of above-right, below-right, above-left and
+    below-left whose box (estimated in fractions of the axes, ``xlim`` / ``ylim``, default the
+    points' range, for a 4-inch panel at 7 pt) is clear of the labels placed before it, else the
+    one that overlaps least.
+
+    Examples:
+        >>> label_offsets([0.0, 0.0, 1.0], [0.0, 0.0, 1.0], ["PullCube", "StackPyramid", "Pick"])
+        [(3, 3, 'left'), (3, -9, 'left'), (3, 3, 'left')]
+    """
+    xs, ys = np.asarray(x, float), np.asarray(y, float)
+    x0, x1 = xlim or (xs.min(), xs.max())
+    y0, y1 = ylim or (ys.min(), ys.max())
+    xn = (xs - x0) / max(float(x1 - x0), 1e-9)
+    yn = (ys - y0) / max(float(y1 - y0), 1e-9)
+    height = 0.05
+    choices = [(3, 3, "left", 1, 1), (3, -9, "left", 1, -1), (-3, 3, "right", -1, 1),
+               (-3, -9, "right", -1, -1)]  # fmt: skip
+    placed: list[tuple[float, float, float, float]] = []
+    out = []
+
+    def overlap(b: tuple[float, float, float, float]) -> float:
+        return sum(
+            max(0.0, min(b[2], p[2]) - max(b[0], p[0]))
+            * max(0.0, min(b[3], p[3]) - max(b[1], p[1]))
+            for p in placed
+        )
+
+    for xi, yi, name in zip(xn, yn, names):
+        width = 0.015 * len(name)
+        boxes = {}
+        for c in choices:
+            left = xi if c[3] > 0 else xi - width
+            bottom = yi if c[4] > 0 else yi - height
+            boxes[c] = (left, bottom, left + width, bottom + height)
+        best = min(choices, key=lambda c: overlap(boxes[c]))  # min keeps the first of equals
+        placed.append(boxes[best])
+        out.append(best[:3])
+    return out
+
+
 def plot_gain_per_task(
     doc: Mapping[str, Any],
     path: str | os.PathLike,
@@ -645,8 +694,10 @@ def plot_gain_per_task(
     fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4.2), squeeze=False)
     for ax, (label, x) in zip(axes[0], panels):
         ax.errorbar(x, gain, yerr=err, fmt="o", capsize=3, color="#d62728")
-        for xi, yi, t in zip(x, gain, tasks):
-            ax.annotate(t.replace("-v1", ""), (xi, yi), fontsize=7, xytext=(3, 3),
+        names = [t.replace("-v1", "") for t in tasks]
+        where = label_offsets(x, gain, names, xlim=ax.get_xlim(), ylim=ax.get_ylim())
+        for xi, yi, name, (dx, dy, ha) in zip(x, gain, names, where):
+            ax.annotate(name, (xi, yi), fontsize=7, xytext=(dx, dy), ha=ha,
                         textcoords="offset points")  # fmt: skip
         ax.axhline(0.0, color="#7f7f7f", lw=0.8)
         ax.set_xlabel(label)
