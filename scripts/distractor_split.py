@@ -25,17 +25,9 @@ import argparse
 import json
 from pathlib import Path
 
+from uatorchrl.evaluation.report import distractor_seeds
 from uatorchrl.evaluation.stats import mcnemar_exact
 from uatorchrl.evaluation.store import current_rows, read_episodes, read_keyframes
-
-
-def touched(keyframes: list[dict], strategy: str, column: str) -> set[tuple[str, int]]:
-    """The (task, seed) whose ``strategy`` episode had ``column`` = 1 at some keyframe."""
-    return {
-        (k["task"], int(k["seed"]))
-        for k in keyframes
-        if k.get("strategy") == strategy and k.get(column) == 1.0
-    }
 
 
 def split_rows(folder: str | Path, a: str, b: str) -> list[dict]:
@@ -49,9 +41,9 @@ def split_rows(folder: str | Path, a: str, b: str) -> list[dict]:
     if not any(k.get("argmax_on_distractor") is not None for k in keyframes):
         raise SystemExit(f"{folder}: no distractor columns in the keyframe log (no distractors?)")
     pairs = sorted({(t, x) for s, t, x in ok if s == a} & {(t, x) for s, t, x in ok if s == b})
-    by_b = touched(keyframes, b, "argmax_on_distractor")
-    by_a_argmax = touched(keyframes, a, "argmax_on_distractor")
-    by_a_chosen = touched(keyframes, a, "chosen_on_distractor")
+    by_b = distractor_seeds(keyframes, b)
+    by_a_argmax = distractor_seeds(keyframes, a)
+    by_a_chosen = distractor_seeds(keyframes, a, "chosen_on_distractor")
     groups = {
         "all seeds": set(pairs),
         f"{b}'s argmax on a distractor (the registered split)": by_b,

@@ -49,6 +49,7 @@ from uatorchrl.strategies import base_strategy, is_abstain
 __all__ = [
     "abstention_summary",
     "distractor_markdown",
+    "distractor_seeds",
     "distractor_summary",
     "markdown_table",
     "summarise",
@@ -289,6 +290,26 @@ def _abstention_counts(eps: dict[Any, dict[str, Any]], ref: dict[Any, dict[str, 
     }
 
 
+def distractor_seeds(
+    keyframes: list[dict[str, Any]], strategy: str, column: str = "argmax_on_distractor"
+) -> set[tuple[str, int]]:
+    """The ``(task, seed)`` whose ``strategy`` episode had ``column`` (``argmax_on_distractor``
+    or ``chosen_on_distractor``) set at some keyframe of the keyframe log.
+
+    Examples:
+        >>> kfs = [{"task": "T", "strategy": "greedy", "seed": 1, "argmax_on_distractor": 0.0},
+        ...        {"task": "T", "strategy": "greedy", "seed": 1, "argmax_on_distractor": 1.0},
+        ...        {"task": "T", "strategy": "greedy", "seed": 2, "argmax_on_distractor": 0.0}]
+        >>> distractor_seeds(kfs, "greedy")
+        {('T', 1)}
+    """
+    return {
+        (k["task"], int(k["seed"]))
+        for k in keyframes
+        if k.get("strategy") == strategy and k.get(column) == 1.0
+    }
+
+
 def distractor_summary(
     run: dict[str, Any],
     keyframes: list[dict[str, Any]],
@@ -322,9 +343,8 @@ def distractor_summary(
 'lured_seeds': 1, 'success_lured': 0.0, 'success_not_lured': 1.0}
     """
     lured: dict[str, set[int]] = {}
-    for k in keyframes:
-        if k.get("strategy") == "greedy" and k.get("argmax_on_distractor") == 1.0:
-            lured.setdefault(k["task"], set()).add(int(k["seed"]))
+    for task, seed in distractor_seeds(keyframes, "greedy"):
+        lured.setdefault(task, set()).add(seed)
     out: dict[str, Any] = {}
     for task in run["tasks"]:
         for s in run["strategies"]:
