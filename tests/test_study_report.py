@@ -241,6 +241,40 @@ def test_variations_document(folders, tmp_path):
         parse_variation("camera_shift=outputs/x")
 
 
+def test_variations_document_takes_every_entry_on_the_tasks_all_of_them_ran(folders, tmp_path):
+    # the nominal run has a task (StackCube) the varied run left out: its average must be over
+    # the two shared tasks, or the nominal point sits higher or lower for another reason
+    root, out = folders
+    two = TASKS[:2]
+    draws = {t: v for t, v in _draw([0.1, 0.2, 0.0], 31).items() if t in two}
+    varied = _folder(tmp_path / "stale", {"greedy": draws})
+    entries = [
+        {"name": "nominal", "magnitude": 0.0, "arms": {"greedy": (root / "main", "greedy")}},
+        {"name": "stale_calibration", "magnitude": 1.0, "arms": {"greedy": (varied, "greedy")}},
+    ]
+    doc = variations_document(entries, n_boot=200)
+    assert doc["tasks"] == two
+    nominal, stale = doc["variations"]
+    assert set(nominal["tasks"]) == set(two)
+    assert nominal["average"]["greedy"]["success_points"] == pytest.approx(
+        100 * np.mean([np.mean(list(out["greedy"][t].values())) for t in two])
+    )
+    assert stale["against_nominal"][0]["pairs"] == 2 * len(SEEDS)
+    # tasks given: taken as given
+    one = variations_document(entries, tasks=["PushCube-v1"], n_boot=200)
+    assert one["tasks"] == ["PushCube-v1"]
+    assert one["variations"][0]["average"]["greedy"]["success_points"] == pytest.approx(
+        100 * np.mean(list(out["greedy"]["PushCube-v1"].values()))
+    )
+    # no shared task: a clear error
+    other = _folder(tmp_path / "other", {"greedy": {"StackCube-v1": {SEEDS[0]: True}}})
+    with pytest.raises(ConfigError, match="share no task"):
+        variations_document(
+            [entries[1], {"name": "x", "magnitude": 1.0, "arms": {"greedy": (other, "greedy")}}],
+            n_boot=10,
+        )
+
+
 def test_quality_document_on_the_seeds_every_snapshot_ran(folders, tmp_path):
     root, out = folders
     # two snapshots on the first 20 seeds (their own checkpoints); the final policy's folder

@@ -411,27 +411,34 @@ def variations_document(
             where both of its arms are there.
 
     Returns:
-        ``{"variations": [{"name", "magnitude", "tasks": {task: {arm: {"episodes",
+        ``{"tasks", "variations": [{"name", "magnitude", "tasks": {task: {arm: {"episodes",
         "successes"}}}, "average": {arm: {"success_points", "ci95"}}, "comparisons": [{"a",
         "b", "pairs", "diff_points", "ci95", "p_mcnemar"}], "against_nominal": [{"arm",
-        "pairs", "diff_points", "ci95", "p_mcnemar", "per_task"}]}]}``; ``average`` is the
-        equal-weight mean over tasks with a stratified bootstrap 95 % interval;
+        "pairs", "diff_points", "ci95", "p_mcnemar", "per_task"}]}]}``; every entry is taken
+        on the same ``tasks`` (by default those every entry ran: a nominal run with a task the
+        varied runs left out would otherwise average over other tasks than they do, and its
+        point would not be comparable), and ``average`` is the equal-weight mean over them with a
+        stratified bootstrap 95 % interval;
         ``against_nominal`` (a varied entry, when a nominal one is given) is each arm's varied
         - nominal success on the seeds both ran (the degradation, paired: a seed's varied scene
         is its nominal scene changed).
     """
     out = []
     nominal = next((e for e in entries if e["name"] == "nominal"), None)
-    nominal_arms = (
-        {n: load_arm(f, s)[0] for n, (f, s) in nominal["arms"].items()} if nominal else {}
-    )
-    for e in entries:
-        loaded = (
-            nominal_arms
-            if e is nominal
-            else {n: load_arm(f, s)[0] for n, (f, s) in e["arms"].items()}
-        )  # the nominal folder is read once
-        ts = tasks or list(dict.fromkeys(t for arm in loaded.values() for t, _ in arm))
+    arms = [
+        {n: load_arm(f, s)[0] for n, (f, s) in e["arms"].items()} for e in entries
+    ]  # every folder is read once
+    ran = [{t for arm in a.values() for t, _ in arm} for a in arms]
+    ts = list(tasks) if tasks else [
+        t for t in dict.fromkeys(t for a in arms for arm in a.values() for t, _ in arm)
+        if all(t in r for r in ran)
+    ]  # fmt: skip
+    if not ts:
+        raise ConfigError(
+            "the variation runs share no task: give tasks=[...] that every one of them ran"
+        )
+    nominal_arms = arms[entries.index(nominal)] if nominal else {}
+    for e, loaded in zip(entries, arms):
         table = {
             t: {n: {k: v for k, v in c.items() if k != "wilson95"} for n, c in row.items()}
             for t, row in _task_table(loaded, ts).items()
@@ -455,7 +462,7 @@ def variations_document(
                 for c in [compare_arms(loaded[n], nominal_arms[n], ts, n_boot=n_boot, seed=seed)]
             ]
         out.append(entry)
-    return {"variations": out}
+    return {"tasks": ts, "variations": out}
 
 
 def _pyplot():
@@ -482,7 +489,12 @@ def _save_figure(fig, path: str | os.PathLike, footnote: str, *, bottom: float) 
 
 def plot_variations(doc: Mapping[str, Any], path: str | os.PathLike, *, footnote: str = "") -> Path:
     """Success against variation magnitude: one panel per variation, one line per strategy
-    (equal-weight mean over tasks, bootstrap 95 % bars); the nominal run, if given, at 0."""
+    (equal-weight mean over tasks, bootstrap 95 % bars); the nominal run, if given, at 0.
+
+    Where the entries carry ``against_nominal``, a second row shows each strategy's paired
+    change against nominal on the seeds both ran: the top row's points may stand on different
+    seeds (a 30-seed degradation run beside a 150-seed nominal one), the bottom row's do not.
+    """
     plt = _pyplot()
 
     entries = doc["variations"]
@@ -490,25 +502,60 @@ def plot_variations(doc: Mapping[str, Any], path: str | os.PathLike, *, footnote
     names = list(dict.fromkeys(e["name"] for e in entries if e["name"] != "nominal"))
     if not names:
         raise ValueError("no varied entry to plot (only nominal)")
-    fig, axes = plt.subplots(1, len(names), figsize=(4.2 * len(names), 3.8), squeeze=False)
+    paired = any(e.get("against_nominal") for e in entries)
+    rows = 2 if paired else 1
+    # one y scale per row: the presets' drops are compared across panels
+    fig, axes = plt.subplots(
+        rows,
+        len(names),
+        figsize=(4.2 * len(names), 3.6 * rows),
+        squeeze=False,
+        sharey="row",
+        sharex="col",
+    )
     colours = {"greedy": "#7f7f7f", "ua-uncalibrated": "#1f77b4", "ua-calibrated": "#d62728"}
-    for ax, name in zip(axes[0], names):
+    n_tasks = len(doc.get("tasks", ())) or "all"
+
+    order = list(dict.fromkeys(s for e in entries for s in e["average"]))
+
+    def line(ax, row, strategy):
+        # strategies side by side at a magnitude (their bars would hide each other)
+        x = np.array([m for m, _ in row]) + 0.03 * (order.index(strategy) - (len(order) - 1) / 2)
+        y = np.array([a[0] for _, a in row])
+        err = np.abs(np.array([a[1] for _, a in row]).T - y)
+        ax.errorbar(x, y, yerr=err, fmt="o-", capsize=3, label=strategy,
+                    color=colours.get(strategy))  # fmt: skip
+
+    for k, name in enumerate(names):
+        ax = axes[0][k]
         pts = sorted(nominal + [e for e in entries if e["name"] == name],
                      key=lambda e: e["magnitude"])  # fmt: skip
         for strategy in dict.fromkeys(s for e in pts for s in e["average"]):
-            row = [
-                (e["magnitude"], e["average"][strategy]) for e in pts if strategy in e["average"]
-            ]
-            x = np.array([m for m, _ in row])
-            y = np.array([a["success_points"] for _, a in row])
-            err = np.abs(np.array([a["ci95"] for _, a in row]).T - y)
-            ax.errorbar(x, y, yerr=err, fmt="o-", capsize=3, label=strategy,
-                        color=colours.get(strategy))  # fmt: skip
+            line(ax, [(e["magnitude"], (e["average"][strategy]["success_points"],
+                                         e["average"][strategy]["ci95"]))
+                      for e in pts if strategy in e["average"]], strategy)  # fmt: skip
         ax.set_title(name, fontsize=10)
         ax.set_xlabel("magnitude (0: nominal)")
-        ax.set_ylabel("success, tasks weighted equally (%)")
+        ax.tick_params(labelbottom=True)  # sharex hides them above the second row
+        if k == 0:
+            ax.set_ylabel(f"success, {n_tasks} tasks weighted equally (%)")
         ax.legend(frameon=False, fontsize=7)
-    return _save_figure(fig, path, footnote, bottom=0.04)
+        if not paired:
+            continue
+        ax = axes[1][k]
+        ax.axhline(0.0, color="#bbbbbb", lw=0.8)
+        diffs: dict[str, list] = {}
+        for e in pts:
+            for d in e.get("against_nominal", []):
+                diffs.setdefault(d["arm"], []).append(
+                    (e["magnitude"], (d["diff_points"], d["ci95"]))
+                )
+        for strategy, row in diffs.items():
+            line(ax, row, strategy)
+        ax.set_xlabel("magnitude")
+        if k == 0:
+            ax.set_ylabel("varied - nominal, same seeds (points)")
+    return _save_figure(fig, path, footnote, bottom=0.04 / rows)
 
 
 def quality_document(
