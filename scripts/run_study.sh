@@ -31,7 +31,8 @@
 #                    (the online check also runs the released setting: docs/study-plan.md "Changes")
 #   var_study        greedy, ua-uncalibrated, ua-calibrated on 100 varied test seeds per task
 #   var_report       the second study's analysis (docs/results/distractors/study.json, its
-#                    gain_per_task.png), docs/results/variations.json, success_vs_magnitude.png
+#                    gain_per_task.png and the second variation's), docs/results/variations.json,
+#                    success_vs_magnitude.png
 # The var_* stages from var_calib_demos on take VARIATION (default distractors); run them again
 # with VARIATION=$(cat outputs/ten_task/variations/second_variation) if var_choose names one.
 # Environment: CKPT, CAL, OUT, RESULTS (below), NICE (default 0), WORKERS (collector workers,
@@ -321,12 +322,13 @@ stage_var_report() {
   # one (in the Holm family) -> $RESULTS/distractors/study.json and gain_per_task.png beside it.
   local d="$VAR_OUT/distractors/study" second="" p m
   local arms="greedy=$d,ua-calibrated=$d,ua-uncalibrated=$d"
-  local secondary="ua-uncalibrated vs greedy,ua-calibrated vs ua-uncalibrated"
+  local secondary="ua-uncalibrated vs greedy,ua-calibrated vs ua-uncalibrated" figures=""
   [ -f "$VAR_OUT/second_variation" ] && second=$(cat "$VAR_OUT/second_variation")
   if [ -n "$second" ]; then
     arms+=",greedy@$second=$VAR_OUT/$second/study:greedy"
     arms+=",ua-calibrated@$second=$VAR_OUT/$second/study:ua-calibrated"
     secondary+=",ua-calibrated@$second vs greedy@$second"
+    figures="ua-calibrated@$second vs greedy@$second"  # its gain per task, beside the primary's
   fi
   # variations.json: every preset and magnitude; a studied variation's m = 1 entry is its own
   # study run (its first 30 seeds are the degradation's)
@@ -340,7 +342,7 @@ stage_var_report() {
       fi
     done
   done
-  run "$U" study "arms=[$arms]" "secondary=[$secondary]" \
+  run "$U" study "arms=[$arms]" "secondary=[$secondary]" "gain_figures=[$figures]" \
     temperatures="$(CAL="$CAL/distractors" winner_temperatures)" \
     out="$RESULTS/distractors/study.json" "variations=[${specs%,}]" \
     "variation_comparisons=[ua-calibrated vs greedy,ua-uncalibrated vs greedy,ua-calibrated vs ua-uncalibrated]" \

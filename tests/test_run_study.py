@@ -226,6 +226,7 @@ def test_every_stage_is_a_valid_command_wired_to_the_files_before_it(study):
         "[ua-uncalibrated vs greedy,ua-calibrated vs ua-uncalibrated,"
         "ua-calibrated@camera_shift vs greedy@camera_shift]"
     )
+    assert rep["gain_figures"] == "[ua-calibrated@camera_shift vs greedy@camera_shift]"
     assert rep["temperatures"] == f"{cal}/distractors/temperatures.json"
     specs = rep["variations"].strip("[]").split(",")
     assert specs[0] == f"nominal@0={out}/study" and len(specs) == 1 + 4 * 3

@@ -395,13 +395,13 @@ def test_degradation_runs_of_greedy_alone_and_the_success_figure(folders, tmp_pa
     assert f"{d['pairs']}, {d['p_mcnemar']:.2g} |" in rows[0]
 
 
-def _moves_folder(path):
+def _moves_folder(path, ok=None):
     """greedy and ua-calibrated on four seeds of one task, with ua's keyframe log: seeds 0 and 2
     move (0 once, 2 twice), 1 and 3 never do."""
     seeds = SEEDS[:4]
     run = _run(["greedy", "ua-calibrated"], seeds=seeds)
     write_run_file(path, run)
-    ok = {"greedy": [False, True, True, False], "ua-calibrated": [True, True, False, False]}
+    ok = ok or {"greedy": [False, True, True, False], "ua-calibrated": [True, True, False, False]}
     moved = {0: [0.0, 2.0, 0.0], 1: [0.0, 0.0, 0.0], 2: [1.0, 0.0, 2.0], 3: [0.0, 0.0, 0.0]}
     cm = {0: [0.0, 3.1, 0.0], 1: [0.0] * 3, 2: [1.56, 0.0, 3.0], 3: [0.0] * 3}
     eps, kfs = EpisodeLog(path / EPISODES_FILE), EpisodeLog(path / KEYFRAMES_FILE)
@@ -446,3 +446,34 @@ def test_selector_moves_against_hand_counts(tmp_path):
     assert doc["selector_moves"]["ua-calibrated"][TASKS[0]] == t
     bad = ["study", *args, f"out={out}", "temperatures=null", "moves_baseline=greddy"]
     assert main(bad) == 2  # a mistyped baseline is an error, not a silent skip
+
+
+def test_an_arm_of_another_condition_is_paired_with_its_own_greedy(tmp_path):
+    # the second study's document holds the distractor run and the stale-calibration run on the
+    # same seeds: the stale run's selector moves must be paired with the stale run's greedy (its
+    # unmoved episodes then agree with it), not with the distractor run's, and a gain figure of
+    # that comparison is drawn on request
+    a = _moves_folder(tmp_path / "distractors")
+    b = _moves_folder(
+        tmp_path / "stale",
+        ok={"greedy": [False, False, True, True], "ua-calibrated": [True, False, False, True]},
+    )
+    out = tmp_path / "r" / "study.json"
+    args = [
+        f"arms=[greedy={a},ua-calibrated={a},greedy@stale={b}:greedy,"
+        f"ua-calibrated@stale={b}:ua-calibrated]",
+        "secondary=[ua-calibrated@stale vs greedy@stale]", "bootstrap=200",
+        "temperatures=null", f"out={out}",
+    ]  # fmt: skip
+    assert main(["study", *args, "gain_figures=[ua-calibrated@stale vs greedy@stale]"]) == 0
+    moves = json.loads(out.read_text())["selector_moves"]
+    assert set(moves) == {"ua-calibrated", "ua-calibrated@stale"}  # no greedy arm is "moved"
+    own = selector_moves(b, "ua-calibrated", load_arm(b, "greedy")[0])
+    assert moves["ua-calibrated@stale"] == own
+    assert own["all"]["unmoved"]["discordant"] == 0  # paired with the distractor greedy: 2
+    other = selector_moves(b, "ua-calibrated", load_arm(a, "greedy")[0])
+    assert other["all"]["unmoved"]["discordant"] == 2
+    fig = out.parent / "gain_per_task_ua-calibrated@stale_vs_greedy@stale.png"
+    assert fig.stat().st_size > 10_000
+    # a figure of a comparison the document does not hold: a clear error
+    assert main(["study", *args, "gain_figures=[ua-calibrated vs greedy@stale]"]) == 2

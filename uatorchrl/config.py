@@ -473,6 +473,11 @@ class StudyConfig:
         "greedy",
     )
     temperatures: str | None = _help("temperatures.json for the gain-vs-log-T panel", None)
+    gain_figures: list[str] = _help(
+        'further comparisons "a vs b" of study.json drawn like the first one, each as '
+        "gain_per_task_<a>_vs_<b>.png beside it (no log-T panel); empty: none",
+        factory=list,
+    )
     variations: list[str] = _help(
         'deployment variations "name@magnitude=<evaluate folder>" (one run per variation and '
         "magnitude, every strategy in it; nominal@0=<folder> for the unvaried env); empty: none",

@@ -819,7 +819,8 @@ def _write_json(path: str | os.PathLike, doc: Mapping[str, Any]) -> Path:
 
 
 def study(cfg) -> dict[str, Any]:
-    """``uatorchrl study``: write ``cfg.out`` (``study.json``) and ``gain_per_task.png`` beside it;
+    """``uatorchrl study``: write ``cfg.out`` (``study.json``) and ``gain_per_task.png`` beside it
+    (the first comparison; ``cfg.gain_figures``: ``gain_per_task_<a>_vs_<b>.png`` for others);
     with ``cfg.variations``, ``cfg.variations_out`` (``variations.json``) too.
 
     Args:
@@ -850,17 +851,23 @@ def study(cfg) -> dict[str, Any]:
             raise ConfigError(
                 f"moves_baseline {base!r} is not an arm; arms: {list(arms)} (null: no moves)"
             )
-        greedy, _ = load_arm(*arms[base])
-        moves, blocks = {}, {}
+        baselines, moves, blocks = {}, {}, {}
         for name, (folder, strategy) in arms.items():
-            if name != base and (Path(folder) / KEYFRAMES_FILE).exists():
-                # one read of each folder's keyframe log (the study's arms share one folder)
-                key = Path(folder).resolve()
-                if key not in blocks:
-                    blocks[key] = keyframe_blocks(Path(folder))
-                moves[name] = selector_moves(
-                    folder, strategy, greedy, tasks=list(doc["tasks"]), blocks=blocks[key]
-                )
+            # an arm "<name>@<condition>" (another study's run in this document) is paired with
+            # "<base>@<condition>" where there is one: its seeds' scenes are that run's
+            at = name.partition("@")[2]
+            b = f"{base}@{at}" if at and f"{base}@{at}" in arms else base
+            if name == b or not (Path(folder) / KEYFRAMES_FILE).exists():
+                continue
+            if b not in baselines:
+                baselines[b] = load_arm(*arms[b])[0]
+            # one read of each folder's keyframe log (the study's arms share one folder)
+            key = Path(folder).resolve()
+            if key not in blocks:
+                blocks[key] = keyframe_blocks(Path(folder))
+            moves[name] = selector_moves(
+                folder, strategy, baselines[b], tasks=list(doc["tasks"]), blocks=blocks[key]
+            )
         doc["selector_moves"] = moves
     out = _write_json(cfg.out, doc)
     temps = None
@@ -883,6 +890,17 @@ def study(cfg) -> dict[str, Any]:
             doc, out.parent / "gain_per_task.png", a=first["a"], b=first["b"],
             temperatures=temps, footnote=machine_summary(),
         )  # fmt: skip
+    for spec in cfg.gain_figures:
+        a, b = parse_comparison(spec)
+        if not any((c["a"], c["b"]) == (a, b) for c in doc["comparisons"]):
+            raise ConfigError(
+                f"gain_figures: {spec!r} is not a comparison of the document; give one of "
+                f"{[c['a'] + ' vs ' + c['b'] for c in doc['comparisons']]}"
+            )
+        from uatorchrl.machine import machine_summary
+
+        plot_gain_per_task(doc, out.parent / f"gain_per_task_{a}_vs_{b}.png", a=a, b=b,
+                           footnote=machine_summary())  # fmt: skip
     if cfg.variations:
         pairs = [parse_comparison(c) for c in cfg.variation_comparisons]
         names = sorted({x for p in pairs for x in p})
