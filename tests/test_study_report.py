@@ -477,3 +477,33 @@ def test_an_arm_of_another_condition_is_paired_with_its_own_greedy(tmp_path):
     assert fig.stat().st_size > 10_000
     # a figure of a comparison the document does not hold: a clear error
     assert main(["study", *args, "gain_figures=[ua-calibrated vs greedy@stale]"]) == 2
+
+
+def test_gain_figure_keeps_long_labels_inside(folders, tmp_path, monkeypatch):
+    # the second study's arm names ("ua-calibrated@stale_calibration") made the gain axis'
+    # label longer than the axis: it ran off the top and bottom of the PNG
+    import uatorchrl.evaluation.study_report as report
+
+    root, _ = folders
+    long_a, long_b = "ua-calibrated@stale_calibration", "greedy@stale_calibration"
+    doc = study_document(
+        {long_b: (root / "main", "greedy"), long_a: (root / "main", "ua-calibrated")},
+        primary=[(long_a, long_b)], n_boot=50,
+    )  # fmt: skip
+    seen = []
+    save = report._save_figure
+
+    def check(fig, path, footnote, *, bottom):
+        fig.tight_layout(rect=(0, bottom, 1, 1))
+        fig.canvas.draw()
+        box = fig.bbox
+        for ax in fig.axes:
+            label = ax.yaxis.label.get_window_extent()
+            seen.append(label.height)
+            assert box.y0 <= label.y0 and label.y1 <= box.y1, ax.get_ylabel()
+        return save(fig, path, footnote, bottom=bottom)
+
+    monkeypatch.setattr(report, "_save_figure", check)
+    report.plot_gain_per_task(doc, tmp_path / "g.png", a=long_a, b=long_b)
+    assert seen and (tmp_path / "g.png").stat().st_size > 10_000
+    assert report.gain_label("ua-calibrated", "greedy") == "ua-calibrated - greedy (points)"

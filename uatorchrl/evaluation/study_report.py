@@ -59,6 +59,7 @@ __all__ = [
     "parse_variation",
     "parse_quality_point",
     "label_offsets",
+    "gain_label",
     "plot_gain_per_task",
     "plot_quality_curve",
     "plot_variations",
@@ -707,6 +708,22 @@ def label_offsets(
     return out
 
 
+def gain_label(a: str, b: str, width: int = 36) -> str:
+    """The gain axis' label ``"a - b (points)"``, broken before ``" - "`` when longer than
+    ``width`` characters: a 4.2-inch axis holds about 36 (the second study's
+    ``ua-calibrated@stale_calibration - greedy@stale_calibration`` ran off the figure).
+
+    Examples:
+        >>> gain_label("ua-calibrated", "greedy")
+        'ua-calibrated - greedy (points)'
+        >>> print(gain_label("ua-calibrated@stale_calibration", "greedy@stale_calibration"))
+        ua-calibrated@stale_calibration
+        - greedy@stale_calibration (points)
+    """
+    label = f"{a} - {b} (points)"
+    return label if len(label) <= width else f"{a}\n- {b} (points)"
+
+
 def plot_gain_per_task(
     doc: Mapping[str, Any],
     path: str | os.PathLike,
@@ -748,7 +765,7 @@ def plot_gain_per_task(
                         textcoords="offset points")  # fmt: skip
         ax.axhline(0.0, color="#7f7f7f", lw=0.8)
         ax.set_xlabel(label)
-        ax.set_ylabel(f"{a} - {b} (points)")
+        ax.set_ylabel(gain_label(a, b))
     fig.suptitle(f"Gain per task ({comp['pairs']} pairs)", fontsize=10)
     return _save_figure(fig, path, footnote, bottom=0.03)
 
