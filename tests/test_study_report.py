@@ -475,8 +475,10 @@ def test_an_arm_of_another_condition_is_paired_with_its_own_greedy(tmp_path):
     assert other["all"]["unmoved"]["discordant"] == 2
     fig = out.parent / "gain_per_task_ua-calibrated@stale_vs_greedy@stale.png"
     assert fig.stat().st_size > 10_000
-    # a figure of a comparison the document does not hold: a clear error
+    # a figure of a comparison the document does not hold: a clear error, before any file
+    out.unlink()
     assert main(["study", *args, "gain_figures=[ua-calibrated vs greedy@stale]"]) == 2
+    assert not out.exists()
 
 
 def test_gain_figure_keeps_long_labels_inside(folders, tmp_path, monkeypatch):

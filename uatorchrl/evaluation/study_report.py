@@ -886,6 +886,13 @@ def study(cfg) -> dict[str, Any]:
                 folder, strategy, baselines[b], tasks=list(doc["tasks"]), blocks=blocks[key]
             )
         doc["selector_moves"] = moves
+    gain_figures = [parse_comparison(spec) for spec in cfg.gain_figures]
+    for spec, (a, b) in zip(cfg.gain_figures, gain_figures):
+        if not any((c["a"], c["b"]) == (a, b) for c in doc["comparisons"]):
+            raise ConfigError(
+                f"gain_figures: {spec!r} is not a comparison of the document; give one of "
+                f"{[c['a'] + ' vs ' + c['b'] for c in doc['comparisons']]}"
+            )  # before anything is written
     out = _write_json(cfg.out, doc)
     temps = None
     if cfg.temperatures:
@@ -907,13 +914,7 @@ def study(cfg) -> dict[str, Any]:
             doc, out.parent / "gain_per_task.png", a=first["a"], b=first["b"],
             temperatures=temps, footnote=machine_summary(),
         )  # fmt: skip
-    for spec in cfg.gain_figures:
-        a, b = parse_comparison(spec)
-        if not any((c["a"], c["b"]) == (a, b) for c in doc["comparisons"]):
-            raise ConfigError(
-                f"gain_figures: {spec!r} is not a comparison of the document; give one of "
-                f"{[c['a'] + ' vs ' + c['b'] for c in doc['comparisons']]}"
-            )
+    for a, b in gain_figures:
         from uatorchrl.machine import machine_summary
 
         plot_gain_per_task(doc, out.parent / f"gain_per_task_{a}_vs_{b}.png", a=a, b=b,
