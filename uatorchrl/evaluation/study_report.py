@@ -49,6 +49,7 @@ from uatorchrl.evaluation.store import (
     read_episodes,
     read_keyframes,
 )
+from uatorchrl.machine import machine_summary
 
 __all__ = [
     "compare_arms",
@@ -894,6 +895,7 @@ def study(cfg) -> dict[str, Any]:
                 f"{[c['a'] + ' vs ' + c['b'] for c in doc['comparisons']]}"
             )  # before anything is written
     out = _write_json(cfg.out, doc)
+    footnote = machine_summary()  # every figure says the machine
     temps = None
     if cfg.temperatures:
         from uatorchrl.modules.temperature import TemperatureScaler
@@ -908,17 +910,13 @@ def study(cfg) -> dict[str, Any]:
         first = doc["comparisons"][0]
         if temps is not None and not all(t in temps for t in first["per_task"]):
             temps = None  # the panel needs every task's T
-        from uatorchrl.machine import machine_summary
-
         plot_gain_per_task(
             doc, out.parent / "gain_per_task.png", a=first["a"], b=first["b"],
-            temperatures=temps, footnote=machine_summary(),
+            temperatures=temps, footnote=footnote,
         )  # fmt: skip
     for a, b in gain_figures:
-        from uatorchrl.machine import machine_summary
-
         plot_gain_per_task(doc, out.parent / f"gain_per_task_{a}_vs_{b}.png", a=a, b=b,
-                           footnote=machine_summary())  # fmt: skip
+                           footnote=footnote)  # fmt: skip
     if cfg.variations:
         pairs = [parse_comparison(c) for c in cfg.variation_comparisons]
         names = sorted({x for p in pairs for x in p})
@@ -944,10 +942,8 @@ def study(cfg) -> dict[str, Any]:
         )
         vpath = _write_json(cfg.variations_out, var)
         if any(e["name"] != "nominal" for e in var["variations"]):
-            from uatorchrl.machine import machine_summary
-
             plot_variations(var, vpath.parent / "success_vs_magnitude.png",
-                            footnote=machine_summary())  # fmt: skip
+                            footnote=footnote)  # fmt: skip
         doc = {**doc, "variations_file": str(vpath)}
     if cfg.quality:
         points = []
@@ -959,8 +955,6 @@ def study(cfg) -> dict[str, Any]:
             points, a=a, b=b, tasks=cfg.tasks, n_boot=int(cfg.bootstrap), seed=int(cfg.seed)
         )
         qpath = _write_json(cfg.quality_out, qdoc)
-        from uatorchrl.machine import machine_summary
-
-        plot_quality_curve(qdoc, qpath.parent / "gain_vs_quality.png", footnote=machine_summary())
+        plot_quality_curve(qdoc, qpath.parent / "gain_vs_quality.png", footnote=footnote)
         doc = {**doc, "quality_file": str(qpath)}
     return doc
