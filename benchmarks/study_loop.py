@@ -9,7 +9,7 @@ folders, once per arm:
   seed sharing an episode until their actions differ, then branching off it;
 * ``lockstep`` (only if asked with ``--arms``): ``collector.lockstep=true``.
 
-Prints each arm's wall-clock time and episodes/min, the ratios to ``per_strategy``, how many
+Prints each arm's wall-clock time and episodes/min, the ratios to the first arm (the reference), how many
 keyframes each strategy shared under branching, and checks that every seed's outcome (success,
 keyframes, planning failures, digest) is identical across the arms. Then times where an episode's
 time goes, in this process on the first task: each strategy alone in a keyframe env against the
@@ -18,10 +18,22 @@ keyframes, each policy stage, planning + execution, rendering, bookkeeping), and
 a worker (its first env: the first render in a process compiles the renderer's pipelines), which
 ``per_strategy`` pays twice per task and strategy and ``branching`` once per worker.
 
+``--study`` takes the ten-task study's configuration (its checkpoint, selector, temperatures,
+8 tasks and per-task cuts); ``--stages`` turns on the workers' stage clocks
+(:mod:`uatorchrl.profiling`) and prints, per pooled arm, every stage's share of the pool's time
+(workers x wall) with its seconds per strategy-episode, the event counts (forwards, decided and
+replayed keyframes, simulated episodes) and each process's peak resident memory; the arm
+``reference`` runs the code of another source tree (``--reference-tree``, e.g. a ``git
+worktree`` of an earlier commit), so a change is measured against the loop before it. Every arm
+runs in a fresh process.
+
 Usage::
 
     python benchmarks/study_loop.py                                # 3 tasks x 3 strategies x 25
     python benchmarks/study_loop.py --tasks PickCube-v1 --episodes 4 --json out.json
+    python benchmarks/study_loop.py --study --episodes 10 --arms branching --stages --breakdown-episodes 0
+    git worktree add /tmp/ref HEAD~1 && python benchmarks/study_loop.py --study --episodes 25 \
+        --arms reference branching --reference-tree /tmp/ref --stages --breakdown-episodes 0
 """
 
 from __future__ import annotations
@@ -29,8 +41,11 @@ from __future__ import annotations
 import argparse
 import collections
 import json
+import os
 import queue
 import shutil
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -42,7 +57,6 @@ from tensordict.nn import InteractionType, set_interaction_type
 from torchrl.envs.utils import step_mdp
 
 from uatorchrl.checkpoint import load_actor
-from uatorchrl.cli import run
 from uatorchrl.data.splits import split_seeds
 from uatorchrl.envs.keyframe_env import ManiSkillKeyframeEnv
 from uatorchrl.envs.study_env import StudyEnv
@@ -52,13 +66,41 @@ from uatorchrl.evaluation.store import read_episodes
 from uatorchrl.lockstep import BranchingPolicy
 from uatorchrl.modules import TemperatureScaler
 from uatorchrl.policy import BASE_STRATEGIES, make_policy
+from uatorchrl.profiling import ENV_VAR, read_stage_clocks
 
 SAME = ("success", "keyframes", "planning_failures", "digest")
 ARMS = {
     "per_strategy": [],
     "branching": ["collector.branching=true"],
     "lockstep": ["collector.lockstep=true"],
+    "reference": ["collector.branching=true"],
 }
+"""Each arm's overrides. ``reference``: branching with the code of ``--reference-tree`` (e.g. a
+``git worktree`` of an earlier commit), to compare today's code with an earlier one."""
+STUDY_CHECKPOINT = "checkpoints/ten_task/policy.pt"
+STUDY_SELECTOR = "checkpoints/ten_task/calibration/selector.json"
+STUDY_TEMPERATURES = "checkpoints/ten_task/calibration/temperatures.json"
+STUDY_TASKS = [
+    "PickCube-v1",
+    "PushCube-v1",
+    "PullCube-v1",
+    "StackCube-v1",
+    "LiftPegUpright-v1",
+    "PlaceSphere-v1",
+    "PullCubeTool-v1",
+    "StackPyramid-v1",
+]
+"""The ten-task study's configuration (``docs/study-plan.md``): its checkpoint, selector and
+temperatures, the eight tasks its screen kept; the cuts come from the demo manifest."""
+
+
+def study_cuts(manifest: str = "checkpoints/ten_task/demos_manifest.json") -> dict[str, int]:
+    """Each task's cut, as ``scripts/run_study.sh`` computes it: twice its longest train demo."""
+    tasks = json.loads(Path(manifest).read_text())["tasks"]
+    return {
+        t: 2 * max(e["keyframes"] for e in v["splits"]["train"]["kept"].values())
+        for t, v in sorted(tasks.items())
+    }
 
 
 def _argv(args, out: Path) -> list[str]:
@@ -74,14 +116,147 @@ def _argv(args, out: Path) -> list[str]:
     ]
     if args.max_keyframes:
         argv.append(f"collector.max_keyframes={args.max_keyframes}")
+    if args.cuts:
+        cuts = ", ".join(f"{t}: {c}" for t, c in args.cuts.items())
+        argv.append(f"collector.max_keyframes_per_task={{{cuts}}}")
+    if args.temperatures:
+        argv.append(f"temperatures={args.temperatures}")
     return argv
 
 
-def _evaluate(args, out: Path, arm: str) -> tuple[float, list[dict]]:
+def _evaluate(args, out: Path, arm: str, clocks: Path | None = None) -> tuple[float, list[dict]]:
+    """One arm's ``uatorchrl evaluate``, in a fresh process (every arm pays its own imports);
+    ``reference`` runs the code of ``--reference-tree``. With ``clocks``, the workers' stage
+    clocks go there."""
+    env = dict(os.environ)
+    env.pop(ENV_VAR, None)
+    if clocks is not None:
+        env[ENV_VAR] = str(clocks)  # the spawned workers read it at import
+    if arm == "reference":
+        env["PYTHONPATH"] = os.pathsep.join(
+            filter(None, [args.reference_tree, env.get("PYTHONPATH")])
+        )
+    cmd = [sys.executable, "-m", "uatorchrl.cli", "evaluate", *_argv(args, out), *ARMS[arm]]
     t0 = time.perf_counter()
-    if run("evaluate", _argv(args, out) + ARMS[arm]) != 0:
-        raise SystemExit(f"evaluate ({arm}) failed")
-    return time.perf_counter() - t0, read_episodes(out)
+    res = subprocess.run(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    wall = time.perf_counter() - t0
+    if res.returncode != 0:
+        raise SystemExit(f"evaluate ({arm}) failed:\n{res.stderr[-3000:]}")
+    return wall, read_episodes(out)
+
+
+# ---------------------------------------------------------------------- the whole run's stages
+_STAGE_ROWS = (
+    ("worker start-up (spawn, interpreter, imports)", ("(start-up)",)),
+    ("env build (a task's first env in a worker)", ("env build",)),
+    ("wait for work (idle polls)", ("wait for work",)),
+    ("reset: scene rebuild", ("reset/scene rebuild",)),
+    ("reset: planner", ("reset/planner",)),
+    ("reset: render", ("reset/render",)),
+    ("reset: rest", ("reset",)),
+    (
+        "replay: plan + execute",
+        (
+            "replay/plan + execute",
+            "replay/plan + execute/screw",
+            "replay/plan + execute/screw/execute",
+            "replay/plan + execute/RRTConnect",
+            "replay/plan + execute/RRTConnect/execute",
+            "replay/plan + execute/gripper",
+        ),
+    ),
+    ("replay: render", ("replay/render",)),
+    ("replay: success check, rest", ("replay/success check", "replay")),
+    ("policy: voxelizer", ("policy: Voxelizer",)),
+    ("policy: actor forward", ("policy: VoxelActor",)),
+    (
+        "policy: temperature, selector, signals, decoder",
+        ("policy: temperature, selector, signals, decoder",),
+    ),
+    ("step: screw plan", ("step/plan + execute/screw",)),
+    ("step: RRTConnect plan (after a failed screw plan)", ("step/plan + execute/RRTConnect",)),
+    (
+        "step: execute the plan (simulation)",
+        (
+            "step/plan + execute/screw/execute",
+            "step/plan + execute/RRTConnect/execute",
+        ),
+    ),
+    ("step: gripper, obstacles, rest", ("step/plan + execute/gripper", "step/plan + execute")),
+    ("step: render", ("step/render",)),
+    ("step: success check, rest", ("step/success check", "step")),
+    ("collector, tensordict handling, transfers", ("(rest of the worker)",)),
+    ("no worker alive (pool start, shutdown)", ("(no worker)",)),
+)
+"""The table's rows: a label and the stage-clock paths it sums (``uatorchrl/profiling.py``)."""
+
+
+def stage_table(clocks: list[dict], wall: float, workers: int, episodes: int) -> dict:
+    """Seconds, share of the pool's time (``workers x wall``) and seconds per strategy-episode
+    per stage, summed over the workers' clocks; plus their event counts."""
+    spent: dict[str, float] = collections.defaultdict(float)
+    counts: dict[str, int] = collections.defaultdict(int)
+    alive = 0.0
+    main = [c for c in clocks if c.get("role") == "main"]
+    clocks = [c for c in clocks if c.get("role") != "main"]
+    memory = {
+        "worker_peak_rss_mb": [round(c.get("max_rss_mb", 0.0)) for c in clocks],
+        "main_peak_rss_mb": round(main[0]["max_rss_mb"]) if main else None,
+    }
+    memory["pool_peak_rss_mb"] = sum(memory["worker_peak_rss_mb"]) + (
+        memory["main_peak_rss_mb"] or 0
+    )
+    for c in clocks:
+        for k, v in c["spent"].items():
+            spent[k] += v
+        for k, v in c["counts"].items():
+            counts[k] += v
+        spent["(start-up)"] += c.get("start_up_s", 0.0)
+        spent["(rest of the worker)"] += c["alive_s"] - sum(c["spent"].values())
+        spent["(rest of the worker)"] -= c.get("start_up_s", 0.0)
+        alive += c["alive_s"]
+    spent["(no worker)"] = max(0.0, workers * wall - alive)
+    budget = workers * wall
+    rows, seen = {}, set()
+    for label, paths in _STAGE_ROWS:
+        sec = sum(spent.get(p, 0.0) for p in paths)
+        seen.update(paths)
+        rows[label] = {"s": sec, "share": sec / budget, "s_per_episode": sec / episodes}
+    other = sum(v for k, v in spent.items() if k not in seen)
+    if other > 1e-9:
+        rows["other stages"] = {
+            "s": other,
+            "share": other / budget,
+            "s_per_episode": other / episodes,
+        }
+    return {
+        "rows": rows,
+        "counts": dict(counts),
+        "pool_s": budget,
+        "processes": len(clocks),
+        "memory": memory,
+    }
+
+
+def _print_stage_table(arm: str, table: dict, n: int) -> None:
+    print(
+        f"{arm}: where the pool's time went ({table['processes']} worker processes, "
+        f"{table['pool_s']:.0f} worker-seconds = workers x wall, {n} strategy-episodes):"
+    )
+    print(f"  {'stage':52s} {'s':>8s} {'share':>7s} {'s/episode':>10s}")
+    for label, r in table["rows"].items():
+        print(f"  {label:52s} {r['s']:8.1f} {r['share']:7.1%} {r['s_per_episode']:10.3f}")
+    c = table["counts"]
+    print(
+        "  counts: "
+        + ", ".join(f"{k} {v}" for k, v in sorted(c.items()))
+        + f" (for {n} strategy-episodes)"
+    )
+    m = table["memory"]
+    print(
+        f"  peak resident memory: workers {m['worker_peak_rss_mb']} MB, main process "
+        f"{m['main_peak_rss_mb']} MB; all together at most {m['pool_peak_rss_mb']} MB"
+    )
 
 
 # ---------------------------------------------------------------------- the breakdown
@@ -261,56 +436,111 @@ def _print_breakdown(bd: dict, blocks: int, workers: int, n: int) -> None:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument(
+        "--study",
+        action="store_true",
+        help="the ten-task study's configuration: its checkpoint, selector, temperatures, "
+        "8 tasks and per-task cuts (overrides --checkpoint, --selector-file, --tasks, "
+        "--max-keyframes)",
+    )
     p.add_argument("--checkpoint", default="checkpoints/policy.pt")
     p.add_argument(
         "--selector-file",
         default="checkpoints/calibration/selector.json",
         help="the sweep's choice (the study's selector); null: the default selector",
     )
-    p.add_argument("--tasks", nargs="+", default=["PickCube-v1", "PushCube-v1", "StackCube-v1"])
+    p.add_argument("--temperatures", default=None, help="default: the checkpoint's calibration")
+    p.add_argument(
+        "--tasks", nargs="+", default=None, help="default: PickCube, PushCube, StackCube"
+    )
     p.add_argument("--strategies", nargs="+", default=list(BASE_STRATEGIES))
     p.add_argument("--episodes", type=int, default=25)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--max-keyframes", type=int, default=10)
-    p.add_argument("--arms", nargs="+", default=["per_strategy", "branching"], choices=list(ARMS))
+    p.add_argument(
+        "--arms",
+        nargs="+",
+        default=["per_strategy", "branching"],
+        choices=list(ARMS),
+        help="the first is the reference the others are compared with",
+    )
+    p.add_argument(
+        "--reference-tree",
+        default=None,
+        help="the source tree the reference arm imports uatorchrl from (PYTHONPATH)",
+    )
+    p.add_argument(
+        "--stages",
+        action="store_true",
+        help="time every stage in the workers of the pooled arms (uatorchrl/profiling.py)",
+    )
     p.add_argument("--breakdown-episodes", type=int, default=5, help="0: no breakdown")
     p.add_argument("--json", default=None)
     args = p.parse_args()
-    if args.arms[0] != "per_strategy":
-        args.arms = ["per_strategy"] + [a for a in args.arms if a != "per_strategy"]
+    args.cuts = {}
+    if args.study:
+        args.checkpoint, args.selector_file = STUDY_CHECKPOINT, STUDY_SELECTOR
+        args.temperatures = STUDY_TEMPERATURES
+        args.tasks = args.tasks or list(STUDY_TASKS)
+        args.max_keyframes = None
+        args.cuts = {t: c for t, c in study_cuts().items() if t in args.tasks}
+    args.tasks = args.tasks or ["PickCube-v1", "PushCube-v1", "StackCube-v1"]
+    if "reference" in args.arms and not args.reference_tree:
+        p.error(
+            "the reference arm needs --reference-tree (e.g. git worktree add /tmp/ref <commit>)"
+        )
     torch.set_num_threads(1)
     print(machine_line())
     root = Path(tempfile.mkdtemp(prefix="study_loop_"))
-    out: dict = {"machine": machine_line(), "tasks": args.tasks, "episodes": args.episodes}
-    walls, rows = {}, {}
+    out: dict = {
+        "machine": machine_line(),
+        "tasks": args.tasks,
+        "episodes": args.episodes,
+        "cuts": args.cuts or args.max_keyframes,
+        "arms": {a: ARMS[a] for a in args.arms},
+    }
+    walls, rows, tables = {}, {}, {}
     try:
         for arm in args.arms:
-            walls[arm], rows[arm] = _evaluate(args, root / arm, arm)
+            # the reference tree may predate the stage clock
+            timed = arm not in ("per_strategy", "reference")
+            clocks = root / f"{arm}_clocks" if args.stages and timed else None
+            walls[arm], rows[arm] = _evaluate(args, root / arm, arm, clocks)
             print(f"{arm}: {len(rows[arm])} episodes in {walls[arm]:.0f} s", flush=True)
+            if clocks is not None:
+                tables[arm] = stage_table(
+                    read_stage_clocks(clocks), walls[arm], args.workers, len(rows[arm])
+                )
     finally:
         shutil.rmtree(root, ignore_errors=True)
     key = lambda r: (r["task"], r["strategy"], r["seed"])  # noqa: E731
     outcome = {arm: {key(r): tuple(r.get(k) for k in SAME) for r in rs} for arm, rs in rows.items()}
-    base = outcome["per_strategy"]
+    ref = args.arms[0]
+    base = outcome[ref]
     n = len(base)
-    identical = {arm: o == base for arm, o in outcome.items() if arm != "per_strategy"}
+    identical = {arm: o == base for arm, o in outcome.items() if arm != ref}
+    out["reference"] = ref
     out["seconds"] = walls
     out["episodes_per_min"] = {arm: 60 * n / w for arm, w in walls.items()}
-    out["speedup"] = {arm: walls["per_strategy"] / w for arm, w in walls.items()}
+    out["speedup"] = {arm: walls[ref] / w for arm, w in walls.items()}
     out["identical_outcomes"] = identical
     for arm, w in walls.items():
         print(
             f"{arm:13s} {n} episodes in {w:6.0f} s = {60 * n / w:5.1f} episodes/min "
-            f"({walls['per_strategy'] / w:.2f}x)"
+            f"({walls[ref] / w:.2f}x against {ref})"
         )
-    if "branching" in rows:
+    for arm in rows:
+        if arm == "per_strategy":
+            continue
         shared = collections.defaultdict(lambda: [0, 0])
-        for r in rows["branching"]:
+        for r in rows[arm]:
             shared[r["strategy"]][0] += r.get("branch", 0)
             shared[r["strategy"]][1] += r["keyframes"]
-        out["shared_keyframes"] = {s: {"shared": a, "of": b} for s, (a, b) in shared.items()}
+        out.setdefault("shared_keyframes", {})[arm] = {
+            s: {"shared": a, "of": b} for s, (a, b) in shared.items()
+        }
         print(
-            "branching: keyframes shared with another strategy: "
+            f"{arm}: keyframes shared with another strategy: "
             + ", ".join(f"{s} {a}/{b} ({a / max(b, 1):.0%})" for s, (a, b) in shared.items())
         )
     if "lockstep" in rows:
@@ -318,7 +548,10 @@ def main() -> None:
             collections.Counter(r["strategy"] for r in rows["lockstep"] if r.get("lockstep"))
         )
     for arm, same in identical.items():
-        print(f"identical per-seed outcomes ({', '.join(SAME)}), {arm}: {same}")
+        print(f"identical per-seed outcomes ({', '.join(SAME)}), {arm} vs {ref}: {same}")
+    for arm, table in tables.items():
+        out.setdefault("stages", {})[arm] = table
+        _print_stage_table(arm, table, len(rows[arm]))
     if args.breakdown_episodes:
         bd = _breakdown(args)
         out["breakdown"] = bd
@@ -326,7 +559,7 @@ def main() -> None:
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1))
     if not all(identical.values()):
-        raise SystemExit("a per-seed outcome differs between the arms")
+        raise SystemExit(f"a per-seed outcome differs from the reference arm ({ref})")
 
 
 if __name__ == "__main__":

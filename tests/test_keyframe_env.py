@@ -255,3 +255,31 @@ def test_parallel_env_runs_one_episode():
         assert seeds[0] != seeds[1]
     finally:
         penv.close()
+
+
+def _frozen_in_a_worker(_) -> tuple[int, int, int]:
+    import gc
+
+    from uatorchrl.envs.keyframe_env import freeze_worker_heap
+
+    before = len(gc.get_objects())
+    freeze_worker_heap()
+    return before, gc.get_freeze_count(), len(gc.get_objects())
+
+
+def test_worker_heap_is_frozen_in_workers_only():
+    # The main process (here: the test process) keeps its garbage collector as it is ...
+    import gc
+    import multiprocessing
+
+    from uatorchrl.envs.keyframe_env import freeze_worker_heap
+
+    assert multiprocessing.parent_process() is None
+    freeze_worker_heap()
+    assert gc.get_freeze_count() == 0
+    # ... a worker moves its imports (ManiSkill's task modules included) out of the collector's
+    # walks, so the gc.collect() of every scene rebuild walks a few thousand objects
+    with multiprocessing.get_context("spawn").Pool(1) as pool:
+        before, frozen, after = pool.map(_frozen_in_a_worker, [0])[0]
+    assert frozen > before  # ManiSkill's modules were imported, then frozen
+    assert after < 0.05 * frozen

@@ -48,6 +48,7 @@ from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 
 from uatorchrl.envs.keyframe_env import HELP_KEY
 from uatorchrl.envs.study_env import ITEM_KEY, LEAD_KEY
+from uatorchrl.profiling import CLOCK
 
 __all__ = ["LOCKSTEP_KEY", "BranchingPolicy", "LockstepPolicy", "agrees"]
 
@@ -174,10 +175,15 @@ class BranchingPolicy(LockstepPolicy):
         idle = item is not None and bool((item < 0).all())
         if idle and self._blank is not None and self._blank.batch_size == batch:
             return tensordict.update(self._blank.clone())
-        work = self.shared(tensordict.copy())  # shallow: grid and logits land in the copy only
+        CLOCK.count("forwards")
+        work = tensordict.copy()  # shallow: grid and logits land in the copy only
+        for module in self.shared.module:  # as self.shared(work), each stage timed
+            with CLOCK.stage(f"policy: {type(module).__name__}"):
+                work = module(work)
         keys = set(work.keys())
         shared = work.select(*[k for k in _SHARED if k in keys])
-        outs = [_outputs(self.stages[s](shared.copy())) for s in self.strategies]
+        with CLOCK.stage("policy: temperature, selector, signals, decoder"):
+            outs = [_outputs(self.stages[s](shared.copy())) for s in self.strategies]
         lead = tensordict.get(LEAD_KEY, None)
         n = batch.numel()
         if lead is None:

@@ -78,6 +78,7 @@ from uatorchrl.envs.variations import (
     shifted_pose,
     variation_rng,
 )
+from uatorchrl.profiling import CLOCK
 
 ACTION_DIM = 9
 LABEL_TASK, LABEL_DISTRACTOR = 1, 2
@@ -576,7 +577,7 @@ class ManiSkillKeyframeEnv(EnvBase):
         )
 
         with contextlib.redirect_stdout(io.StringIO()):
-            return PandaArmMotionPlanningSolver(
+            planner = PandaArmMotionPlanningSolver(
                 self._env,
                 debug=False,
                 vis=False,
@@ -584,12 +585,25 @@ class ManiSkillKeyframeEnv(EnvBase):
                 visualize_target_grasp_pose=False,
                 print_env_info=False,
             )
+        if CLOCK.enabled:  # the stage clock tells a plan from its execution
+            follow = planner.follow_path
+
+            def timed_follow(*args, **kwargs):
+                with CLOCK.stage("execute"):
+                    return follow(*args, **kwargs)
+
+            planner.follow_path = timed_follow
+        return planner
 
     def _tcp_pose(self) -> torch.Tensor:
         return self._env.agent.tcp.pose.raw_pose[0].to(torch.float32).cpu()
 
     def observe(self) -> TensorDict:
         """Render the current keyframe observation (the same one :meth:`step` returns)."""
+        with CLOCK.stage("render"):
+            return self._observe()
+
+    def _observe(self) -> TensorDict:
         with self._rendering() as env:
             obs = env.get_obs()
         pc = obs["pointcloud"]
@@ -729,17 +743,19 @@ class ManiSkillKeyframeEnv(EnvBase):
         self._episode_seed = seed
         # the task's hooks read the variation while the scene is rebuilt (and only then)
         self._env._uat_variation = self._active = self.variation
-        with self._rendering():
-            # Rebuilding the scene at every reset makes a seed reproduce its episode exactly:
-            # some tasks drift on repeated resets otherwise (ManiSkill 3.0.1: seeded resets of
-            # a reused scene are not always identical).
+        with self._rendering(), CLOCK.stage("scene rebuild"):
+            # Rebuilding the scene at every reset makes a seed reproduce its episode exactly. A
+            # reused scene starts from the same state, but its episodes drift once an earlier
+            # one ran in it (benchmarks/scene_reuse.py: greedy episodes differed on 2 of 8
+            # StackCube seeds and 7 of 8 PullCubeTool seeds, ManiSkill 3.0.1).
             self._env.reset(seed=seed, options=dict(reconfigure=True))
         self._show_markers()
         # The scene (and its segmentation ids) is rebuilt at every reset: look them up once here.
         self._ground_ids = [
             i for i, a in self._env.segmentation_id_map.items() if getattr(a, "name", "") == _GROUND
         ]
-        self._planner = self._make_planner()
+        with CLOCK.stage("planner"):
+            self._planner = self._make_planner()
         self._keyframe = 0
         self._camera_poses = self._read_camera_poses() if self._cloud_varies() else None
         phrasings = self.spec_task.instructions
@@ -821,9 +837,13 @@ class ManiSkillKeyframeEnv(EnvBase):
         # whatever ran before it in this process
         seed_motion_planner(planning_seed(self._episode_seed, self._keyframe))
         with contextlib.redirect_stdout(io.StringIO()):  # the solver prints planner statuses
-            res = _plan_and_run(planner.move_to_pose_with_screw, pose, self.refine_steps)
+            with CLOCK.stage("screw"):
+                res = _plan_and_run(planner.move_to_pose_with_screw, pose, self.refine_steps)
             if isinstance(res, int) and res == -1:
-                res = _plan_and_run(planner.move_to_pose_with_RRTConnect, pose, self.refine_steps)
+                with CLOCK.stage("RRTConnect"):
+                    res = _plan_and_run(
+                        planner.move_to_pose_with_RRTConnect, pose, self.refine_steps
+                    )
         return not (isinstance(res, int) and res == -1)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -831,18 +851,19 @@ class ManiSkillKeyframeEnv(EnvBase):
         if ask is not None and bool(ask.any()):
             return self._hand_over()
         p, q, gripper_open, ignore_collisions = self.check_action(tensordict.get("action"))
-        with self._quiet_steps():
+        with self._quiet_steps(), CLOCK.stage("plan + execute"):
             reached = self._move(p, q, ignore_collisions)
             if reached:
                 planner = self._planner
                 if (planner.gripper_state > 0) != gripper_open:
-                    with contextlib.redirect_stdout(io.StringIO()):
+                    with contextlib.redirect_stdout(io.StringIO()), CLOCK.stage("gripper"):
                         if gripper_open:
                             planner.open_gripper()
                         else:
                             planner.close_gripper(gripper_state=self.spec_task.gripper_closed)
         self._keyframe += 1
-        success = self.success()
+        with CLOCK.stage("success check"):
+            success = self.success()
         out = self.observe()
         truncated = self._keyframe >= self.keyframe_budget and not success
         out.set("success", torch.tensor([success]))
@@ -938,7 +959,32 @@ def make_keyframe_env(task: str, **kwargs) -> ManiSkillKeyframeEnv:
     the renderer's point clouds slow down several-fold beside 2 busy torch threads)."""
     torch.set_num_threads(1)
     _die_with_parent()
+    freeze_worker_heap()
     return ManiSkillKeyframeEnv(task, **kwargs)
+
+
+def freeze_worker_heap(*, main_too: bool = False) -> None:
+    """In a worker process: take everything imported so far out of the cyclic garbage
+    collector's reach (``gc.freeze``), ManiSkill's task modules and motion planner included.
+
+    ManiSkill rebuilds the scene at every reset and calls ``gc.collect()`` there; a full
+    collection walks every object of the process (~527,000 once torch, torchrl and ManiSkill
+    are imported): 239 ms of a 442 ms reset in a worker with the study's 8 task envs on the
+    2-core CPU. Frozen, the same collection walks the ~11,000 objects made since (3.7 ms; the
+    reset 244 ms, ``benchmarks/worker_reset.py``) and frees the same garbage: the old scenes are
+    made after the freeze. A no-op in the main process unless ``main_too``
+    (freezing there would keep a user's own garbage cycles alive), and once frozen.
+    """
+    import gc
+    import multiprocessing
+
+    if gc.get_freeze_count() or (multiprocessing.parent_process() is None and not main_too):
+        return
+    import mani_skill.envs  # noqa: F401  (registers every task: their modules, frozen too)
+    from mani_skill.examples.motionplanning.panda import motionplanner  # noqa: F401
+
+    gc.collect()
+    gc.freeze()
 
 
 def _die_with_parent() -> None:

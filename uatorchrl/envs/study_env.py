@@ -54,8 +54,10 @@ from uatorchrl.envs.keyframe_env import (
     ACTION_DIM,
     ManiSkillKeyframeEnv,
     _die_with_parent,
+    freeze_worker_heap,
 )
 from uatorchrl.envs.tasks import get_task, keyframe_cut
+from uatorchrl.profiling import CLOCK
 
 __all__ = [
     "IDLE_ITEM",
@@ -181,7 +183,8 @@ class StudyEnv(EnvBase):
                     f"work item names task {task!r}, not one of this StudyEnv's {self.tasks}: "
                     "pass every task of the study to StudyEnv(tasks=...)"
                 )
-            env = ManiSkillKeyframeEnv(task, **self.env_kwargs)
+            with CLOCK.stage("env build"):
+                env = ManiSkillKeyframeEnv(task, **self.env_kwargs)
             if self.envs and spec_signature(env.observation_spec) != self._signature:
                 raise ValueError(
                     f"{task}'s observation spec differs from {self.tasks[0]}'s (another camera "
@@ -218,16 +221,23 @@ class StudyEnv(EnvBase):
 
     # ------------------------------------------------------------------ reset / step
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        item = self._take()
+        CLOCK.dump()  # the episodes so far (a no-op unless the stage clock is on)
+        with CLOCK.stage("wait for work"):
+            item = self._take()
         self._item = item
         if item is None:
             self._current = None
             return self._idle.clone()
         env = self._env_for(item["task"])
         seed = int(item["seed"])
-        out = env.reset(TensorDict(episode_seed=torch.tensor([seed])))
+        CLOCK.count("episodes")
+        with CLOCK.stage("reset"):
+            out = env.reset(TensorDict(episode_seed=torch.tensor([seed])))
         for k, action in enumerate(item["replay"]):
-            nxt = env.step(TensorDict(action=torch.tensor(action, dtype=torch.float32)))["next"]
+            CLOCK.count("replayed keyframes")
+            with CLOCK.stage("replay"):
+                nxt = env.step(TensorDict(action=torch.tensor(action, dtype=torch.float32)))
+            nxt = nxt["next"]
             if bool(nxt["done"].any()):
                 raise ReplayError(
                     f"work item {item['id']} ({item['task']}, seed {seed}): its replay ended "
@@ -259,7 +269,9 @@ class StudyEnv(EnvBase):
             out.set("truncated", torch.ones(1, dtype=torch.bool))
             out.set("done", torch.ones(1, dtype=torch.bool))
             return out
-        out = env._step(tensordict)
+        CLOCK.count("decided keyframes")
+        with CLOCK.stage("step"):
+            out = env._step(tensordict)
         cut = self.max_keyframes[env.spec_task.env_id]
         if cut is not None and env._keyframe >= cut and not bool(out["done"].any()):
             out.set("truncated", torch.ones(1, dtype=torch.bool))
@@ -270,6 +282,7 @@ class StudyEnv(EnvBase):
         """Nothing to seed: every episode's seed comes with its work item."""
 
     def close(self, *, raise_if_closed: bool = True) -> None:
+        CLOCK.dump()
         for env in getattr(self, "envs", {}).values():
             env.close()
         self.envs = {}
@@ -279,7 +292,9 @@ class StudyEnv(EnvBase):
 def make_study_env(work: Any, tasks: Sequence[str], **kwargs: Any) -> StudyEnv:
     """Picklable factory for collector workers: ``functools.partial(make_study_env, work,
     tasks, max_keyframes=10)``. One torch thread (as :func:`~uatorchrl.envs.keyframe_env.
-    make_keyframe_env`), and the worker ends with its parent."""
+    make_keyframe_env`), the worker ends with its parent, and its imports are frozen out of the
+    garbage collector's walks (:func:`~uatorchrl.envs.keyframe_env.freeze_worker_heap`)."""
     torch.set_num_threads(1)
     _die_with_parent()
+    freeze_worker_heap()
     return StudyEnv(work, tasks, **kwargs)

@@ -91,6 +91,7 @@ from uatorchrl.evaluation.rollout import (
     _keyframe_rows,
 )
 from uatorchrl.lockstep import _DISCRETE, HELP_KEY, LOCKSTEP_KEY, BranchingPolicy, agrees
+from uatorchrl.profiling import CLOCK
 
 __all__ = ["BranchBook", "BranchDivergenceError", "run_branching"]
 
@@ -472,6 +473,8 @@ def run_branching(
                 warnings.warn(f"collector shutdown failed: {err}", RuntimeWarning, stacklevel=2)
     finally:
         manager.shutdown()
+        CLOCK.role = "main"
+        CLOCK.dump()  # the main process's peak memory (a no-op unless the stage clock is on)
     return results
 
 
