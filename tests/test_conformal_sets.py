@@ -213,3 +213,22 @@ def test_errors():
         conformal_quantile([], 0.1)
     with pytest.raises(ValueError, match="qhat must be"):
         conformal_set(torch.zeros(2, 2, 2), float("nan"))
+
+
+def test_a_score_exactly_at_the_quantile_is_inside_the_set():
+    # The set is every voxel with score <= qhat, coverage counts score <= qhat: a calibration
+    # keyframe whose score *is* the quantile is covered, and its expert voxel is in its set.
+    logits = torch.zeros(3, 4, 4, 4)
+    target = torch.tensor([[0, 0, 0], [1, 1, 1], [2, 2, 2]])
+    for i, height in enumerate((2.0, 3.0, 1.0)):
+        logits[i, i, i, i] = height
+    scores = nonconformity_scores(logits, target)
+    cal = conformal_quantile(scores, epsilon=0.3)  # ceil(4 * 0.7) = 3: the largest of 3
+    assert cal.k == 3 and cal.qhat == float(scores.max()) == float(scores[2])
+    mask = conformal_set(logits, cal.qhat)
+    assert all(bool(mask[i, i, i, i]) for i in range(3))
+    assert evaluate_conformal_sets(logits, target, cal.qhat).coverage == 1.0
+    # one float step below, the keyframe at the quantile leaves (and its voxel its set)
+    below = math.nextafter(cal.qhat, 0.0)
+    assert evaluate_conformal_sets(logits, target, below).coverage == pytest.approx(2 / 3)
+    assert not bool(conformal_set(logits, below)[2, 2, 2, 2])

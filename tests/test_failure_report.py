@@ -316,28 +316,34 @@ def test_task_prior_is_the_fit_episodes_success_rate(report, folders):
     assert min(abs(row["auroc_first_keyframe"]["value"] - a) for a in (auc, 1 - auc)) < 1e-9
 
 
-def test_learn_then_test_threshold_matches_a_direct_call(report, folders):
-    doc, out = report
+def _check_thresholds_against_direct_calls(doc, out, folders, risk: str) -> None:
+    """Every selective row of ``doc`` is Learn then Test on the held-out calib episodes' ``risk``
+    ("first": at keyframe 0, "max": over the episode) and its test numbers accept the test
+    episodes whose risk is below it (both risks recomputed from the raw files)."""
     from uatorchrl.modules.success_predictor import load_success_model
 
     model = load_success_model(out / "success_model.json")
     ltt = {tuple(e) for e in doc["ltt_episodes"]}
-    keys, failed, first, _ = _episode_table(
-        folders / "calib", model.features, model.success_probability
-    )
+    pick = 2 if risk == "first" else 3
+    calib = _episode_table(folders / "calib", model.features, model.success_probability)
+    keys, failed, r = calib[0], calib[1], calib[pick]
     held = np.array([k in ltt for k in keys])
-    _, t_failed, t_first, _ = _episode_table(
-        folders / "test", model.features, model.success_probability
-    )
+    test = _episode_table(folders / "test", model.features, model.success_probability)
+    t_failed, t_r = test[1], test[pick]
     for row in doc["selective"]:
-        res = learn_then_test(first[held], failed[held], row["epsilon"], 0.1)
+        res = learn_then_test(r[held], failed[held], row["epsilon"], 0.1)
         thr = res.threshold if math.isfinite(res.threshold) else None
         assert row["threshold"] == pytest.approx(thr, rel=1e-12) and row["valid"] == res.valid
-        acc = t_first <= (res.threshold if thr is not None else -np.inf)
+        acc = t_r <= (res.threshold if thr is not None else -np.inf)
         assert row["test_accepted_share"] == pytest.approx(acc.mean())
         if acc.any():
             assert row["test_failure_rate_accepted"] == pytest.approx(t_failed[acc].mean())
     assert any(r["valid"] for r in doc["selective"])  # something is certified at 0.4
+
+
+def test_learn_then_test_threshold_matches_a_direct_call(report, folders):
+    doc, out = report
+    _check_thresholds_against_direct_calls(doc, out, folders, "first")
 
 
 def test_split_checks_and_cli_errors(folders, tmp_path, capsys):
@@ -481,3 +487,20 @@ def test_certifying_before_the_test_rollouts_gives_the_same_model_and_thresholds
         assert a["test_accepted_share"] is None
     assert first["settings"] == doc["settings"]
     assert "calibration only" in (early / "uncertainty.md").read_text()
+
+
+def test_max_risk_threshold_matches_a_direct_call_on_the_max_risk(report, folders, tmp_path):
+    # selective_risk="max" (stop at the first keyframe whose risk passes the threshold), the
+    # setting the studies ran: its thresholds are Learn then Test on each held-out calib
+    # episode's *maximum* risk, and its test numbers accept an episode whose maximum is below it
+    doc_first, _ = report
+    out = tmp_path / "max"
+    args = [f"calib={folders / 'calib'}", f"test={folders / 'test'}", f"out={out}"]
+    assert main(["failure", *args, "bootstrap=0", "epsilons=[0.2,0.3,0.4]",
+                 "selective_risk=max"]) == 0  # fmt: skip
+    doc = json.loads((out / "uncertainty.json").read_text())
+    _check_thresholds_against_direct_calls(doc, out, folders, "max")
+    # and they are not the first-keyframe ones
+    assert [r["threshold"] for r in doc["selective"]] != [
+        r["threshold"] for r in doc_first["selective"]
+    ]

@@ -188,3 +188,19 @@ def test_include_released_adds_the_authors_setting_whatever_its_offline_rank(
     )
     # every episode was on record from the first call (the fingerprint is the settings)
     assert len(calls) == n
+
+
+def test_recalibrated_temperatures_rerun_every_candidate_not_greedy(files, tmp_path, monkeypatch):
+    # a candidate's episodes depend on the temperatures it selects with: a recalibration written
+    # to the same path must not reuse the old temperatures' episodes (greedy reads none)
+    calls = []
+    monkeypatch.setattr(branching, "run_branching", _fake_branching(calls))
+    online_check(_cfg(files, tmp_path))
+    online_check(_cfg(files, tmp_path))
+    assert len(calls) == 1  # unchanged: everything on record
+    TemperatureScaler(temperatures={"PickCube-v1": 1.5, "PushCube-v1": 0.8}).save(files[1])
+    online_check(_cfg(files, tmp_path))
+    assert len(calls) == 2
+    seeds = list(split_seeds("calib", 500, 504))
+    candidates = ["candidate1", "candidate2", "candidate3", "candidate4"]
+    assert calls[1] == {(t, n): seeds for t in TASKS for n in candidates}

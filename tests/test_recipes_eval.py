@@ -348,3 +348,42 @@ def test_evaluate_under_a_variation(tiny_checkpoint, tmp_path, capsys, pickcube_
     split = "success_lured" if kf["argmax_on_distractor"] else "success_not_lured"
     assert summary[split] == float(ep["success"])
     assert "lured seeds" in (out / "results.md").read_text()
+
+
+@pytest.mark.parametrize(
+    "kind, override, names",
+    [
+        ("negative tau", ["selector.tau=-1"], "tau must be a finite number > 0"),
+        ("unknown distance", ["selector.distance=manhattan"], "selector:"),
+        ("not JSON", ["temperatures={not_json}"], "is not a JSON temperature file"),
+        ("no heads", ["temperatures={no_heads}"], "temperatures="),
+    ],
+)
+def test_bad_selector_values_and_temperature_files_end_in_one_error_line(
+    tiny_checkpoint, tmp_path, capsys, kind, override, names
+):
+    # each is one `error:` line naming the problem and the fix, exit 2, before any episode
+    not_json = tmp_path / "not_json.json"
+    not_json.write_text("T = 2.0\n")
+    no_heads = tmp_path / "no_heads.json"
+    TemperatureScaler(temperatures={TASK: 2.0}).save(no_heads)
+    doc = json.loads(no_heads.read_text())
+    doc.pop("heads")
+    no_heads.write_text(json.dumps(doc))
+    good = tmp_path / "temperatures.json"
+    TemperatureScaler(temperatures={TASK: 2.0}).save(good)
+    argv = [
+        f"checkpoint={tiny_checkpoint}",
+        f"temperatures={good}",
+        "selector_file=null",
+        f"tasks=[{TASK}]",
+        "episodes=1",
+        "progress=false",
+        f"out={tmp_path / 'ev'}",
+    ] + [o.format(not_json=not_json, no_heads=no_heads) for o in override]
+    capsys.readouterr()
+    assert run("evaluate", argv) == 2, kind
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: "), err
+    assert names in err[0]
+    assert not (tmp_path / "ev" / "episodes.jsonl").exists()

@@ -246,3 +246,46 @@ def test_input_errors():
         evaluate_threshold([], [], 0.5)
     with pytest.raises(ValueError, match="threshold must be a number"):
         evaluate_threshold([0.1], [0], float("nan"))
+
+
+def test_fixed_sequence_keeps_the_guarantee_where_testing_every_threshold_breaks_it():
+    # A risk whose failure rate among accepted episodes is *not* monotone in the threshold: the
+    # strictest band is safe (2 %), every looser threshold a true null (cumulative rate
+    # alternating 10.4 % / 10.1 %, above epsilon = 10 %). Testing every threshold and keeping the
+    # loosest rejected one picks a violating threshold far more often than delta; the fixed
+    # sequence (strict to loose, stop at the first kept null) stays within delta.
+    eps, delta, draws = 0.1, 0.1, 1000
+    sizes = [300] + [150] * 12
+    rates = [0.02] + [0.104 if i % 2 == 0 else 0.101 for i in range(12)]
+    total = np.cumsum(sizes)
+    band_rate = [rates[0]] + [
+        (rates[j] * total[j] - rates[j - 1] * total[j - 1]) / sizes[j] for j in range(1, 13)
+    ]
+    assert all(0 <= q <= 1 for q in band_rate)
+    risk = np.concatenate([np.full(n, float(j + 1)) for j, n in enumerate(sizes)])
+    p_fail = np.concatenate([np.full(n, q) for n, q in zip(sizes, band_rate)])
+    rng = np.random.default_rng(0)
+    ltt = every = hb = certified = 0
+    for _ in range(draws):
+        failed = rng.uniform(size=risk.size) < p_fail
+        res = learn_then_test(risk, failed, eps, delta, min_accepted=1)
+        certified += res.valid
+        ltt += res.valid and rates[int(res.threshold) - 1] > eps
+        res = learn_then_test(risk, failed, eps, delta, min_accepted=1, bound="hoeffding_bentkus")
+        hb += res.valid and rates[int(res.threshold) - 1] > eps
+        fails = np.cumsum([failed[risk == j + 1].sum() for j in range(len(sizes))])
+        rejected = np.flatnonzero(binomial_p_value(fails, total, eps) <= delta)
+        every += rejected.size > 0 and rates[rejected[-1]] > eps
+    assert certified / draws > 0.95  # the safe band is found: not a vacuous procedure
+    assert ltt / draws <= delta and hb / draws <= delta
+    assert every / draws > delta + 0.03  # uncorrected: the guarantee breaks
+
+
+@pytest.mark.parametrize(("m", "eps"), [(50, 0.1), (200, 0.1), (100, 0.2), (400, 0.3)])
+def test_hoeffding_bentkus_p_value_is_valid_at_the_null_boundary(m, eps):
+    # At R = epsilon (the null hypothesis' most favourable point) a valid p-value rejects at
+    # level delta at most a delta share of the time
+    delta, draws = 0.1, 20000
+    k = np.random.default_rng(m).binomial(m, eps, size=draws)
+    rejected = hoeffding_bentkus_p_value(k, np.full(draws, m), eps) <= delta
+    assert rejected.mean() <= delta + 3 * math.sqrt(delta * (1 - delta) / draws)

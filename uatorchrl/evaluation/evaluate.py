@@ -110,6 +110,26 @@ def selector_extra(selector: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def _check_selector(selector: dict[str, Any]) -> None:
+    """Build the selector the run would deploy once, before any episode, so that a bad
+    ``selector.*`` value (``tau=-1``, an unknown distance) ends as a config error naming it."""
+    from uatorchrl.modules import UncertaintyAwareSelector
+
+    extra = selector_extra(selector)
+    kwargs: dict[str, Any] = {"method": selector["method"], "distance": selector["distance"]}
+    if "tau_cm" not in extra:
+        kwargs["tau"] = selector["tau"]
+    if selector["search_size"] and "search_size_cm" not in extra:
+        kwargs["search_size"] = selector["search_size"]
+    try:
+        UncertaintyAwareSelector(**kwargs, **extra)
+    except (ValueError, TypeError) as err:
+        raise ConfigError(
+            f"selector: {err.args[0] if err.args else err} (set selector.<key>=<value>; "
+            "`uatorchrl evaluate --help` lists the keys)"
+        ) from err
+
+
 def _check_positive(name: str, value: Any) -> None:
     if not isinstance(value, int) or value < 1:
         raise ConfigError(f"{name} must be a positive integer, got {value!r}: set {name}=N")
@@ -214,6 +234,7 @@ def resolve(cfg: EvaluateConfig) -> dict[str, Any]:
             f"selector.method must be one of {', '.join(SELECTION_METHODS)}, got "
             f"{selector['method']!r}"
         )
+    _check_selector(selector)
     temps = cfg.temperatures or str(ckpt_path.parent / "calibration" / "temperatures.json")
     temps_sha = None
     # the calibrated signals of the keyframe log, for every strategy, when the file covers the
@@ -231,7 +252,13 @@ def resolve(cfg: EvaluateConfig) -> dict[str, Any]:
                 f"temperature file {temps} not found (needed by ua-calibrated); run "
                 f"`uatorchrl calibrate checkpoint={ckpt_path}` or set temperatures=<file>"
             )
-        scaler = TemperatureScaler.load(temps)
+        try:
+            scaler = TemperatureScaler.load(temps)
+        except (ValueError, KeyError, TypeError) as err:  # not JSON, no heads, bad values
+            raise ConfigError(
+                f"temperatures={temps}: {err.args[0] if err.args else err}; point it at a file "
+                f"`uatorchrl calibrate checkpoint={ckpt_path}` wrote"
+            ) from err
         missing = [t for t in tasks if t not in scaler.tasks]
         if missing:
             raise ConfigError(
