@@ -7,6 +7,7 @@ import math
 
 import pytest
 import torch
+from _observations import random_observation
 from scipy.stats import entropy as scipy_entropy
 from tensordict import TensorDict
 
@@ -98,23 +99,7 @@ def test_greedy_with_scaler_changes_no_action():
     torch.manual_seed(0)
     cfg = VoxelActorConfig(voxels=8, patch=4, feat_dim=8, n_latents=4, latent_dim=16, depth=1)
     actor = VoxelActor.from_config(cfg)
-    g = torch.Generator().manual_seed(1)
-    obs = TensorDict(
-        {
-            "observation": {
-                "point_cloud": {
-                    "xyz": torch.rand(1, 500, 3, generator=g),
-                    "rgb": torch.randint(0, 255, (1, 500, 3), generator=g, dtype=torch.uint8),
-                    "valid": torch.ones(1, 500, dtype=torch.bool),
-                },
-                "proprio": torch.zeros(1, 4),
-                "scene_bounds": torch.tensor([[0.0, 0, 0, 1, 1, 1]]),
-            },
-            "language_instruction": ["pick the cube"],
-            "task": ["PickCube-v1"],
-        },
-        batch_size=[1],
-    )
+    obs = random_observation(["PickCube-v1"], ["pick the cube"], points=500, seed=1)
     scaler = TemperatureScaler(temperatures={"PickCube-v1": 3.0})
     plain = make_policy(actor, "greedy")(obs.clone())
     with_t = make_policy(actor, "greedy", scaler=scaler)(obs.clone())

@@ -21,13 +21,15 @@ Every stage is deterministic.
 
 from __future__ import annotations
 
-from typing import Literal
+from collections.abc import Mapping
+from typing import Any, Literal
 
 from tensordict.nn import TensorDictSequential
 
 from uatorchrl.modules.actor import VoxelActor
 from uatorchrl.modules.decoder import KeyframeActionDecoder
 from uatorchrl.modules.help_request import HelpRequest
+from uatorchrl.modules.per_task_selector import PerTaskSelector
 from uatorchrl.modules.selector import UncertaintyAwareSelector
 from uatorchrl.modules.signals import UncertaintySignals
 from uatorchrl.modules.success_predictor import SuccessModel, SuccessPredictor
@@ -67,6 +69,8 @@ def make_policy(
     success_model: SuccessModel | None = None,
     help_threshold: float | None = None,
     help_rule: Literal["first", "max"] = "max",
+    per_task: Mapping[str, Mapping[str, Any]] | None = None,
+    missing_task: Literal["error", "greedy"] = "error",
     **selector_kwargs,
 ) -> TensorDictSequential:
     """Build the deployed policy for one strategy.
@@ -90,6 +94,14 @@ def make_policy(
             signals, the keyframe index from the env's ``"keyframe"``), its certified risk
             threshold and the rule it was certified for (``"first"`` or ``"max"``,
             :class:`~uatorchrl.modules.help_request.HelpRequest`).
+        per_task: per-task selector settings ``{task: UncertaintyAwareSelector keyword
+            arguments}`` (``method``, ``tau``, ``beta``, ...): an uncertainty-aware strategy then
+            deploys each task's own neighbourhood
+            (:class:`~uatorchrl.modules.per_task_selector.PerTaskSelector`, routed by the
+            observation's ``"task"``) instead of ``tau`` / ``distance`` / ``selection`` /
+            ``selector_kwargs``; greedy ignores it.
+        missing_task: what a task outside ``per_task`` gets: ``"error"`` (default) or
+            ``"greedy"`` (with a warning).
         **selector_kwargs: passed to :class:`~uatorchrl.modules.selector.UncertaintyAwareSelector`:
             Algorithm 2's ``search_size``, ``search_step``, ...; ``beta``; ``region_threshold``,
             ``connectivity``; ``tau_cm``, ``search_size_cm`` (the voxel size then comes from
@@ -139,16 +151,23 @@ def make_policy(
         scaler.strict = True
         modules.append(scaler)  # the other strategies select on the raw logits
     method = "greedy" if strategy == "greedy" else selection
-    modules.append(
-        UncertaintyAwareSelector(
-            method=method,
-            tau=tau,
-            distance=distance,
-            grid_size=cfg.voxels,
-            logits_key=logits_key,
-            **selector_kwargs,
+    if per_task is not None and strategy != "greedy":
+        modules.append(
+            PerTaskSelector.from_table(
+                per_task, grid_size=cfg.voxels, logits_key=logits_key, missing=missing_task
+            )
         )
-    )
+    else:
+        modules.append(
+            UncertaintyAwareSelector(
+                method=method,
+                tau=tau,
+                distance=distance,
+                grid_size=cfg.voxels,
+                logits_key=logits_key,
+                **selector_kwargs,
+            )
+        )
     if signals:
         modules.append(UncertaintySignals())
     if abstain:

@@ -11,6 +11,7 @@ Examples:
 from uatorchrl.modules.actor import VoxelActor, VoxelActorConfig
 from uatorchrl.modules.decoder import KeyframeActionDecoder, decode_action, encode_action
 from uatorchrl.modules.instruction import WordEmbeddingEncoder
+from uatorchrl.modules.per_task_selector import PerTaskSelector
 from uatorchrl.modules.selector import SelectorOutput, UncertaintyAwareSelector, select_voxel
 from uatorchrl.modules.success_predictor import (
     SuccessModel,
@@ -24,6 +25,7 @@ from uatorchrl.modules.voxelizer import Voxelizer, voxelize
 
 __all__ = [
     "KeyframeActionDecoder",
+    "PerTaskSelector",
     "SelectorOutput",
     "SuccessModel",
     "SuccessPredictor",

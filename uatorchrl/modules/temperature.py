@@ -46,6 +46,47 @@ FILE_VERSION = 1
 _FIT_FIELDS = ("converged", "nll_before", "nll_after", "ece_before", "ece_after", "n_samples")
 
 
+def read_task_names(
+    tensordict: TensorDictBase, key: NestedKey = TASK_KEY
+) -> tuple[list[str], tuple[int, ...]]:
+    """The task name(s) under ``key``: ``([name], ())`` for one name for the whole batch, else
+    one name per batch element (flattened) and the batch shape.
+
+    Raises:
+        KeyError: no task name under ``key``.
+        ValueError: neither a string nor one string per batch element.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict(batch_size=[2])
+        >>> td["task"] = ["PickCube-v1", "PushCube-v1"]
+        >>> read_task_names(td)
+        (['PickCube-v1', 'PushCube-v1'], (2,))
+    """
+    key = unravel_key(key)
+    if key not in tensordict.keys(include_nested=True, leaves_only=False):
+        raise KeyError(
+            f"no task name under {key!r}; set tensordict[{key!r}] = '<task name>' (one "
+            "name, or one per batch element) before the module runs"
+        )
+    raw = tensordict.get(key)
+    if isinstance(raw, NonTensorStack):
+        raw = raw.tolist()
+    elif isinstance(raw, NonTensorData):
+        raw = raw.data
+    batch = tuple(tensordict.batch_size)
+    if isinstance(raw, str):
+        return [raw], ()
+    if isinstance(raw, (list, tuple)):
+        names, shape = _flatten_names(raw)
+        if shape == batch and all(isinstance(n, str) for n in names):
+            return names, batch
+    raise ValueError(
+        f"the task under {key!r} must be a string or one string per batch element (batch "
+        f"size {list(batch)}), got {_describe(raw)}"
+    )
+
+
 class TemperatureScaler(TensorDictModuleBase):
     """Divide each head's logits by the calibrated temperature of the tensordict's task.
 
@@ -399,28 +440,7 @@ class TemperatureScaler(TensorDictModuleBase):
         return tensordict
 
     def _read_tasks(self, tensordict: TensorDictBase) -> tuple[list[str], tuple[int, ...]]:
-        key = self.task_key
-        if key not in tensordict.keys(include_nested=True, leaves_only=False):
-            raise KeyError(
-                f"no task name under {key!r}; set tensordict[{key!r}] = '<task name>' (one "
-                "name, or one per batch element) before the scaler runs"
-            )
-        raw = tensordict.get(key)
-        if isinstance(raw, NonTensorStack):
-            raw = raw.tolist()
-        elif isinstance(raw, NonTensorData):
-            raw = raw.data
-        batch = tuple(tensordict.batch_size)
-        if isinstance(raw, str):
-            return [raw], ()
-        if isinstance(raw, (list, tuple)):
-            names, shape = _flatten_names(raw)
-            if shape == batch and all(isinstance(n, str) for n in names):
-                return names, batch
-        raise ValueError(
-            f"the task under {key!r} must be a string or one string per batch element (batch "
-            f"size {list(batch)}), got {_describe(raw)}"
-        )
+        return read_task_names(tensordict, self.task_key)
 
     def _lookup(self, names: Sequence[str]) -> torch.Tensor:
         buf = self.log_temperature
