@@ -137,3 +137,56 @@ def test_make_policy_deploys_each_task_s_own_selector():
         make_policy(actor, "ua-uncalibrated", per_task=TABLE)(obs.clone())
     with pytest.warns(UserWarning, match="greedily"):
         make_policy(actor, "ua-uncalibrated", per_task=TABLE, missing_task="greedy")(obs.clone())
+
+
+def test_a_deployment_profile_round_trips_and_feeds_the_selector(tmp_path):
+    from uatorchrl.deployment_profile import DeploymentProfile, TaskProfile, load_profile
+
+    profile = DeploymentProfile(
+        {
+            task: TaskProfile(dict(s), evidence={"calib_pairs": 80, "p_mcnemar": 0.01 * (i + 1)})
+            for i, (task, s) in enumerate(TABLE.items())
+        }
+    )
+    path = profile.save(tmp_path / "profile.json")
+    back = load_profile(path)
+    assert back.to_dict() == profile.to_dict()
+    assert back.selector_table() == TABLE
+    assert back.tasks["PickCube-v1"].evidence == {"calib_pairs": 80, "p_mcnemar": 0.02}
+    # the file's table routes exactly as the hand-made one
+    td = _logits(list(TABLE), seed=4)
+    a = PerTaskSelector.from_table(back.selector_table(), grid_size=10)(td.clone())
+    b = PerTaskSelector.from_table(TABLE, grid_size=10)(td.clone())
+    assert torch.equal(a["action_index", "translation"], b["action_index", "translation"])
+    back.check_temperatures(per_head=False)
+    with pytest.raises(ValueError, match="other temperatures"):
+        back.check_temperatures(per_head=True)
+
+
+def test_bad_profiles_name_the_file_and_the_task(tmp_path):
+    import json
+
+    from uatorchrl.deployment_profile import load_profile
+
+    p = tmp_path / "p.json"
+    p.write_text("not json")
+    with pytest.raises(ValueError, match="is not a JSON deployment profile"):
+        load_profile(p)
+    p.write_text(json.dumps({"format": "uatorchrl-temperatures", "version": 1}))
+    with pytest.raises(ValueError, match="is not a deployment profile"):
+        load_profile(p)
+    doc = {"format": "uatorchrl-deployment-profile", "version": 1}
+    p.write_text(json.dumps({**doc, "tasks": {"PushCube-v1": {"method": "exact"}}}))
+    with pytest.raises(ValueError, match="PushCube-v1's entry has no 'selector'"):
+        load_profile(p)
+    bad = {"PushCube-v1": {"selector": {"method": "exact", "tau": -1}}}
+    p.write_text(json.dumps({**doc, "tasks": bad}))
+    with pytest.raises(ValueError, match=r"p\.json: PushCube-v1: selector settings"):
+        load_profile(p)
+    mode = {"PushCube-v1": {"selector": {"method": "greedy"}, "temperature_mode": "none"}}
+    p.write_text(json.dumps({**doc, "tasks": mode}))
+    with pytest.raises(ValueError, match="temperature_mode must be one of"):
+        load_profile(p)
+    p.write_text(json.dumps({**doc, "version": 2, "tasks": {}}))
+    with pytest.raises(ValueError, match="version 2"):
+        load_profile(p)

@@ -34,6 +34,7 @@ from tensordict import NonTensorData, NonTensorStack, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey, unravel_key, unravel_key_list
 
+from uatorchrl.fileformat import read_format_file
 from uatorchrl.heads import HEADS, LOGITS_KEY, SCALED_LOGITS_KEY, TASK_KEY, check_head
 
 if TYPE_CHECKING:  # imported lazily at run time: calibration imports stay optional here
@@ -587,20 +588,7 @@ class TemperatureScaler(TensorDictModuleBase):
             ValueError: ...t.json is not a temperature file: format is 'something-else', expected 'uatorchrl-temperatures'
         """
         path = Path(path)
-        try:
-            doc = json.loads(path.read_text())
-        except json.JSONDecodeError as err:
-            raise ValueError(f"{path} is not a JSON temperature file: {err}") from None
-        if not isinstance(doc, dict) or doc.get("format") != FILE_FORMAT:
-            fmt = doc.get("format") if isinstance(doc, dict) else None
-            raise ValueError(
-                f"{path} is not a temperature file: format is {fmt!r}, expected {FILE_FORMAT!r}"
-            )
-        if doc.get("version") != FILE_VERSION:
-            raise ValueError(
-                f"{path}: unsupported version {doc.get('version')!r}; this library reads "
-                f"version {FILE_VERSION}"
-            )
+        doc = read_format_file(path, FILE_FORMAT, FILE_VERSION, "temperature file")
         heads = doc.get("heads")
         if not isinstance(heads, list) or not heads or not all(isinstance(h, str) for h in heads):
             raise ValueError(
