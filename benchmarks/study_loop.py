@@ -60,6 +60,7 @@ from uatorchrl.checkpoint import load_actor
 from uatorchrl.data.splits import split_seeds
 from uatorchrl.envs.keyframe_env import ManiSkillKeyframeEnv
 from uatorchrl.envs.study_env import StudyEnv
+from uatorchrl.envs.tasks import demo_cuts
 from uatorchrl.evaluation.branching import BranchBook
 from uatorchrl.evaluation.evaluate import resolve
 from uatorchrl.evaluation.store import read_episodes
@@ -95,12 +96,8 @@ temperatures, the eight tasks its screen kept; the cuts come from the demo manif
 
 
 def study_cuts(manifest: str = "checkpoints/ten_task/demos_manifest.json") -> dict[str, int]:
-    """Each task's cut, as ``scripts/run_study.sh`` computes it: twice its longest train demo."""
-    tasks = json.loads(Path(manifest).read_text())["tasks"]
-    return {
-        t: 2 * max(e["keyframes"] for e in v["splits"]["train"]["kept"].values())
-        for t, v in sorted(tasks.items())
-    }
+    """Each task's cut in the study (:func:`~uatorchrl.envs.tasks.demo_cuts` of its manifest)."""
+    return demo_cuts(json.loads(Path(manifest).read_text()))
 
 
 def _argv(args, out: Path) -> list[str]:

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import uatorchrl
 from uatorchrl.cli import run
+from uatorchrl.envs.tasks import demo_cuts
 from uatorchrl.evaluation.store import read_episodes
 
 SAME = ("success", "keyframes", "planning_failures", "digest")
@@ -33,11 +34,7 @@ ROOT = Path(__file__).resolve().parent.parent
 def study_argv(tasks: list[str], strategies: list[str], episodes: int) -> list[str]:
     """The study's ``uatorchrl evaluate`` overrides for these tasks, strategies and seeds."""
     manifest = json.loads((ROOT / "checkpoints/ten_task/demos_manifest.json").read_text())
-    cuts = {
-        t: 2 * max(e["keyframes"] for e in v["splits"]["train"]["kept"].values())
-        for t, v in manifest["tasks"].items()
-        if t in tasks
-    }
+    cuts = {t: c for t, c in demo_cuts(manifest).items() if t in tasks}
     return [
         "checkpoint=checkpoints/ten_task/policy.pt",
         "selector_file=checkpoints/ten_task/calibration/selector.json",

@@ -419,6 +419,22 @@ def keyframe_cuts(
     return {t: per_task.get(t, max_keyframes) for t in tasks}
 
 
+def demo_cuts(manifest: Mapping) -> dict[str, int]:
+    """The studies' per-task cuts: twice each task's longest kept train demo, in keyframes
+    (``manifest``: a demo manifest's content, ``{"tasks": {task: {"splits": {"train": {"kept":
+    {seed: {"keyframes": n, ...}}}}}}}``), as ``scripts/run_study.sh`` computes them.
+
+    Examples:
+        >>> kept = {"0": {"keyframes": 3}, "1": {"keyframes": 4}}
+        >>> demo_cuts({"tasks": {"StackCube-v1": {"splits": {"train": {"kept": kept}}}}})
+        {'StackCube-v1': 8}
+    """
+    return {
+        t: 2 * max(e["keyframes"] for e in v["splits"]["train"]["kept"].values())
+        for t, v in sorted(manifest["tasks"].items())
+    }
+
+
 def check_keyframe_cuts(cuts: Mapping[str, int], key: str = "max_keyframes_per_task") -> dict:
     """``{task: cut}`` as a config gives it, checked: known tasks, cuts >= 1.
 
