@@ -110,19 +110,23 @@ def selector_extra(selector: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def _selector_kwargs(tau: float, search_size: float | None, extra: dict[str, Any]) -> dict:
+    """``tau``, ``search_size`` and the method's extra settings as the selector takes them:
+    centimetres, when set, replace the voxel values (the selector refuses both)."""
+    kwargs: dict[str, Any] = {"tau": None if "tau_cm" in extra else tau}
+    if search_size and "search_size_cm" not in extra:
+        kwargs["search_size"] = search_size
+    return {**kwargs, **extra}
+
+
 def _check_selector(selector: dict[str, Any]) -> None:
     """Build the selector the run would deploy once, before any episode, so that a bad
     ``selector.*`` value (``tau=-1``, an unknown distance) ends as a config error naming it."""
     from uatorchrl.modules import UncertaintyAwareSelector
 
-    extra = selector_extra(selector)
-    kwargs: dict[str, Any] = {"method": selector["method"], "distance": selector["distance"]}
-    if "tau_cm" not in extra:
-        kwargs["tau"] = selector["tau"]
-    if selector["search_size"] and "search_size_cm" not in extra:
-        kwargs["search_size"] = selector["search_size"]
+    kwargs = _selector_kwargs(selector["tau"], selector["search_size"], selector_extra(selector))
     try:
-        UncertaintyAwareSelector(**kwargs, **extra)
+        UncertaintyAwareSelector(method=selector["method"], distance=selector["distance"], **kwargs)
     except (ValueError, TypeError) as err:
         raise ConfigError(
             f"selector: {err.args[0] if err.args else err} (set selector.<key>=<value>; "
@@ -458,13 +462,7 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
     log = EpisodeLog(out / EPISODES_FILE)
     kf_log = EpisodeLog(out / KEYFRAMES_FILE)
     bar = tqdm(total=n_all, initial=n_all - n_todo, disable=not run["progress"], desc="episodes")
-    extra = dict(run["selector_extra"] or {})
-    # search_size_cm, when set, replaces search_size (the selector refuses both)
-    sel_kwargs = (
-        {"search_size": run["search_size"]}
-        if run["search_size"] and "search_size_cm" not in extra
-        else {}
-    )
+    sel_kwargs = _selector_kwargs(run["tau"], run["search_size"], dict(run["selector_extra"] or {}))
 
     def record(res: dict[str, Any], strategy: str) -> None:
         keyframes = res.pop("keyframe_log", [])
@@ -483,12 +481,10 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
             actor,
             strategy,
             scaler=scaler,
-            tau=None if "tau_cm" in extra else run["tau"],
             distance=run["distance"],
             selection=run["selection"],
             **(help_kwargs if strategy != base_strategy(strategy) else {}),
             **sel_kwargs,
-            **extra,
         )
 
     def play(task: str, strategy: str, policy, seeds: list[int], on_episode, progress=bar):

@@ -409,7 +409,7 @@ class TemperatureScaler(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """Write ``("scaled_logits", head) = logits / T[task]`` for every head (see the class doc)."""
-        names, batch = self._read_tasks(tensordict)
+        names, batch = read_task_names(tensordict, self.task_key)
         temps = self._lookup(names)  # [n, n_cols] float64
         single = len(set(names)) == 1
         for col, (head, ik, ok) in enumerate(
@@ -439,9 +439,6 @@ class TemperatureScaler(TensorDictModuleBase):
                 out = out[:1].expand(math.prod(shape), *out.shape[1:])
             tensordict.set(self.temperature_key, out.reshape(shape + tuple(out.shape[1:])))
         return tensordict
-
-    def _read_tasks(self, tensordict: TensorDictBase) -> tuple[list[str], tuple[int, ...]]:
-        return read_task_names(tensordict, self.task_key)
 
     def _lookup(self, names: Sequence[str]) -> torch.Tensor:
         buf = self.log_temperature
