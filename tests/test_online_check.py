@@ -7,7 +7,7 @@ from __future__ import annotations
 import json
 
 import pytest
-import torch
+from _tiny_policy import TASKS, tiny_policy_files
 
 from uatorchrl.cli import main
 from uatorchrl.config import OnlineCheckConfig, load_config
@@ -16,10 +16,8 @@ from uatorchrl.envs.variations import get_variation
 from uatorchrl.errors import ConfigError
 from uatorchrl.evaluation import branching
 from uatorchrl.evaluation.online_check import choose_online, online_check, top_candidates
-from uatorchrl.modules import TemperatureScaler, VoxelActor, VoxelActorConfig
+from uatorchrl.modules import TemperatureScaler
 
-CFG = VoxelActorConfig(voxels=8, patch=4, feat_dim=8, n_latents=4, latent_dim=16, depth=1, heads=2)
-TASKS = ["PickCube-v1", "PushCube-v1"]
 ROWS = [  # a sweep's candidate rows (hit rates offline)
     {"method": "greedy", "tau": None, "distance": None, "search_size": None, "hit_rate": 0.80},
     {"method": "exact", "tau": 5.0, "distance": "euclidean", "search_size": None, "hit_rate": 0.84},
@@ -35,13 +33,7 @@ ROWS = [  # a sweep's candidate rows (hit rates offline)
 
 @pytest.fixture
 def files(tmp_path):
-    from uatorchrl.checkpoint import export_policy
-
-    torch.manual_seed(0)
-    ckpt = tmp_path / "policy.pt"
-    export_policy(VoxelActor.from_config(CFG), ckpt, tasks=TASKS)
-    temps = tmp_path / "temperatures.json"
-    TemperatureScaler(temperatures={"PickCube-v1": 2.0, "PushCube-v1": 3.0}).save(temps)
+    ckpt, temps = tiny_policy_files(tmp_path)
     sel = tmp_path / "selector.json"
     sel.write_text(json.dumps({"chosen": {"tau": 2.0, "distance": "euclidean",
                                           "selection": "exact"}, "candidates": ROWS}))  # fmt: skip

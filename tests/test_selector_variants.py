@@ -58,17 +58,21 @@ def ball(tau: float, distance: str) -> list[tuple[int, int, int]]:
     return out
 
 
-def ref_restricted(logits: torch.Tensor, tau: float, distance: str, beta: float):
-    """argmax of S over {a : p(a) >= beta max p}; ties: greedy, then the smallest flat index."""
+def ref_restricted(
+    logits: torch.Tensor, tau: float, distance: str, beta: float, level: bool = False
+):
+    """argmax of S over {a : p(a) >= beta max p} (``level``: and a_z = the greedy voxel's z);
+    ties: greedy, then the smallest flat index."""
     shape = tuple(logits.shape)
     x = [float(v) for v in logits.reshape(-1).tolist()]
     q = [int(v) for v in quantise(probabilities(logits)).reshape(-1).tolist()]
     ok = ratio_ok(x, beta)
     offsets = ball(tau, distance)
+    greedy_z = voxels(shape)[first_argmax(x)][2]
     scores = {}
     for a in voxels(shape):
         fa = flat(a, shape)
-        if not ok[fa]:
+        if not ok[fa] or (level and a[2] != greedy_z):
             continue
         s = 0
         for d in offsets:
@@ -192,6 +196,45 @@ def test_restricted_both_scoring_paths(path, beta, monkeypatch):
         chosen, score = ref_restricted(logits, tau, distance, beta)
         assert fidx(out.index, shape) == chosen, (distance, tau)
         assert float(out.score) == pytest.approx(score, rel=1e-6)
+
+
+# ----------------------------------------------------------------------------------------
+# "level" == brute force: "restricted" at the greedy voxel's height
+# ----------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "shape, seed, distance, tau, beta, rounded",
+    [
+        ((9, 9, 9), 20, "euclidean", 2.5, 0.0, False),
+        ((9, 9, 9), 21, "squared", 6.0, 0.05, True),
+        ((7, 8, 9), 22, "euclidean", 5.0, 0.0, True),
+        ((7, 8, 9), 23, "euclidean", 3.2, 0.3, False),
+        ((1, 4, 11), 24, "euclidean", 1.5, 0.0, False),
+    ],
+)
+@pytest.mark.parametrize("path", ["gather", "dense"])
+def test_level_equals_brute_force(shape, seed, distance, tau, beta, rounded, path, monkeypatch):
+    monkeypatch.setattr(sel, "_GATHER_COST_NS", 0 if path == "gather" else 10**12)
+    logits = random_logits(shape, seed, scale=[0.7, 2.0][seed % 2], rounded=rounded)
+    out = select_voxel(logits, "level", tau, distance, beta=beta)
+    chosen, score = ref_restricted(logits, tau, distance, beta, level=True)
+    assert fidx(out.index, shape) == chosen
+    assert float(out.score) == pytest.approx(score, rel=1e-6)
+    assert int(out.index[2]) == int(out.greedy_index[2])
+
+
+def test_level_moves_sideways_where_the_ball_moves_up():
+    """Mass above and beside the peak: the exact ball climbs onto it, "level" only slides."""
+    shape = (9, 9, 9)
+    logits = blobs(shape, [(4, 4, 2), (4, 4, 6), (4, 6, 2)], [0.6, 1.5, 1.0], [6.0, 4.5, 4.0])
+    greedy = select_voxel(logits, "greedy").index.tolist()
+    exact = select_voxel(logits, "exact", 3.0).index.tolist()
+    level = select_voxel(logits, "level", 3.0, beta=0.0).index.tolist()
+    assert greedy == [4, 4, 2]
+    assert exact[2] > greedy[2]  # the ball moves the voxel up ...
+    assert level[2] == greedy[2] and level != greedy  # ... level moves it sideways only
+    assert (
+        fidx(torch.tensor(level), shape) == ref_restricted(logits, 3.0, "euclidean", 0.0, True)[0]
+    )
 
 
 def test_restricted_threshold_is_inclusive():

@@ -46,6 +46,7 @@ from uatorchrl.config import (
     StudyConfig,
     SweepConfig,
     TrainConfig,
+    TuneConfig,
     config_help,
     load_config,
 )
@@ -211,6 +212,23 @@ def run_online_check(cfg: OnlineCheckConfig) -> None:
         )
 
 
+def run_tune(cfg: TuneConfig) -> None:
+    """Per-task selector tuning on calib seeds; print each task's choice."""
+    from uatorchrl.evaluation.tune import tune
+
+    doc = tune(cfg)
+    for task, d in doc["tasks"].items():
+        w = d["winner"]
+        vs = d["policies"][w]["vs_greedy"] if w else None
+        detail = (
+            f"winner {w} ({vs['winner_only']} vs {vs['greedy_only']} discordant seeds, one-sided "
+            f"p = {d['p_guard']:.3g})"
+            if w
+            else "every candidate eliminated"
+        )
+        print(f"{task:>20}: {d['chosen']:<15} {detail}, {d['episodes']} policy-episodes")
+
+
 def run_study(cfg: StudyConfig) -> None:
     """study.json and the gain-per-task figure from evaluation folders; print the comparisons."""
     from uatorchrl.evaluation.study_report import study
@@ -256,6 +274,7 @@ COMMANDS: dict[str, Command] = {
     "online-check": Command(
         OnlineCheckConfig, run_online_check, "the sweep's best selectors vs greedy on calib seeds"
     ),
+    "tune": Command(TuneConfig, run_tune, "choose each task's selector by calib rollouts"),
     "study": Command(StudyConfig, run_study, "study.json: paired comparisons of evaluation runs"),
 }
 """The subcommands, by name (each has ``recipes/<name>.py`` and ``recipes/configs/<name>.yaml``)."""

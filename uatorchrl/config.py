@@ -86,7 +86,8 @@ class SelectorConfig:
 
     method: str = _help(
         "exact: Algorithm 1 over the whole grid; sparse: Algorithm 2; restricted: Algorithm 1 "
-        "over voxels with p >= beta * max p; region: most probable voxel of the heaviest region",
+        "over voxels with p >= beta * max p; region: most probable voxel of the heaviest region; "
+        "level: restricted at the argmax's height",
         "exact",
     )
     tau: float = _help(
@@ -439,6 +440,49 @@ class OnlineCheckConfig:
         factory=VariationConfig,
     )
     out: str = _help("where the episodes go (resumes what is there)", "outputs/online_check")
+    threads: int = _help("torch threads of the main process", 1)
+
+
+@dataclass
+class TuneConfig:
+    """``uatorchrl tune``: each task's selector chosen by rollouts on calib-split seeds."""
+
+    checkpoint: str = _help("policy checkpoint", DEFAULT_CHECKPOINT)
+    temperatures: str = _help(
+        "shared temperatures the candidates run on (uatorchrl calibrate)",
+        "checkpoints/calibration/temperatures.json",
+    )
+    candidates: list[str] = _help(
+        "candidate selectors (uatorchrl/evaluation/tune.py CANDIDATES), in tie order",
+        factory=lambda: [
+            "restricted-1.5",
+            "exact-2",
+            "exact-3",
+            "exact-5",
+            "released",
+            "region",
+            "level-5",
+        ],  # fmt: skip
+    )
+    tasks: list[str] | None = _help("null: the checkpoint's tasks", None)
+    seed_offset: int = _help(
+        "first calib-split seed offset (past every seed an earlier stage used)", 2000
+    )
+    looks: list[int] = _help(
+        "seeds per policy at each look of the elimination; the last is the cap",
+        factory=lambda: [20, 40, 60, 80],
+    )
+    alpha: float = _help("per task, P(the best candidate is eliminated) <= alpha", 0.10)
+    guard_alpha: float = _help(
+        "the guard: the winner replaces greedy only if its one-sided McNemar p < this", 0.05
+    )
+    workers: int = _help("collector worker processes (branching)", 2)
+    max_keyframes: int | None = _help("keyframes after which an episode is cut", None)
+    max_keyframes_per_task: dict[str, int] = _help(
+        "per-task cuts overriding max_keyframes for the tasks named", factory=dict
+    )
+    out: str = _help("where the episodes and tune.json go (resumes what is there)", "outputs/tune")
+    profile: str | None = _help("the deployment profile written (null: <out>/profile.json)", None)
     threads: int = _help("torch threads of the main process", 1)
 
 

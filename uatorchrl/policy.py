@@ -65,7 +65,7 @@ def make_policy(
     signals: bool = True,
     tau: float | None = None,
     distance: str = "euclidean",
-    selection: Literal["exact", "sparse", "restricted", "region"] = "exact",
+    selection: Literal["exact", "sparse", "restricted", "region", "level"] = "exact",
     success_model: SuccessModel | None = None,
     help_threshold: float | None = None,
     help_rule: Literal["first", "max"] = "max",
@@ -87,8 +87,9 @@ def make_policy(
         tau, distance: the neighbourhood (see :func:`~uatorchrl.modules.selector.select_voxel`);
             ``tau=None``: 5.0 voxels, or ``tau_cm=`` in ``selector_kwargs``.
         selection: ``"exact"`` (Algorithm 1), ``"sparse"`` (Algorithm 2), ``"restricted"``
-            (Algorithm 1 over the voxels with ``p >= beta * max p``) or ``"region"`` (the most
-            probable voxel of the heaviest connected region).
+            (Algorithm 1 over the voxels with ``p >= beta * max p``), ``"region"`` (the most
+            probable voxel of the heaviest connected region) or ``"level"`` (``"restricted"`` at
+            the argmax's height: the gripper's height is never changed).
         success_model, help_threshold, help_rule: an ``"+abstain"`` strategy's fitted
             :class:`~uatorchrl.modules.success_predictor.SuccessModel` (features read from the
             signals, the keyframe index from the env's ``"keyframe"``), its certified risk

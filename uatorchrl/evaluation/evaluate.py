@@ -84,7 +84,7 @@ SPARSE_DEFAULTS = {
 }
 """Algorithm 2's settings beyond tau and D, at the paper's values (``selector.*``)."""
 
-SELECTION_METHODS = ("exact", "sparse", "restricted", "region")
+SELECTION_METHODS = ("exact", "sparse", "restricted", "region", "level")
 """The uncertainty-aware selection methods an evaluation accepts (``selector.method``)."""
 
 
@@ -98,7 +98,11 @@ def selector_extra(selector: dict[str, Any]) -> dict[str, Any]:
         >>> selector_extra({"method": "exact", "beta": 0.3, "tau_cm": 7.3, "search_size_cm": None})
         {'tau_cm': 7.3}
     """
-    keys = {"restricted": ("beta",), "region": ("region_threshold", "connectivity")}
+    keys = {
+        "restricted": ("beta",),
+        "level": ("beta",),
+        "region": ("region_threshold", "connectivity"),
+    }
     out = {k: selector[k] for k in keys.get(selector["method"], ())}
     if selector["method"] == "sparse":  # only where not the default: older fingerprints stay
         for k, default in SPARSE_DEFAULTS.items():

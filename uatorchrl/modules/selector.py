@@ -40,6 +40,12 @@ beside the modes, where ``p`` is small):
   connected regions (6- or 26-connectivity); the region holding the most probability wins and
   its most probable voxel is executed.
 
+One selector never moves the executed voxel up or down: ``method="level"`` is ``"restricted"``
+over the plausible voxels *at the greedy voxel's height* only (the grid's last axis is z), so a
+ball whose mass lies above the argmax (on PickCube the tau-5 ball's first move is on average one
+voxel upwards) can move the gripper sideways but not off the grasp height. Its scores are the
+same 3-D ball sums as ``"exact"``'s.
+
 Both thresholds are decided on the logits in float64 (``logit(a) - max logit >= log(beta)``,
 the same inequality as on ``p``, free of the float32 rounding and the ``e**-60`` floor of
 :func:`probabilities`).
@@ -74,8 +80,8 @@ from uatorchrl.config import DEFAULT_TAU  # defined with the config schema, whic
 from uatorchrl.heads import SCALED_LOGITS_KEY, flat_translation_index, unflatten_translation_index
 
 Distance = Literal["squared", "euclidean"]
-Method = Literal["greedy", "exact", "sparse", "restricted", "region"]
-METHODS: tuple[str, ...] = ("greedy", "exact", "sparse", "restricted", "region")
+Method = Literal["greedy", "exact", "sparse", "restricted", "region", "level"]
+METHODS: tuple[str, ...] = ("greedy", "exact", "sparse", "restricted", "region", "level")
 
 SCORE_SCALE = 2.0**50
 """Probabilities are quantised to multiples of ``1 / SCORE_SCALE`` before they are summed."""
@@ -542,12 +548,17 @@ def plausible(logits: torch.Tensor, fraction: float) -> torch.Tensor:
 
 
 def _select_restricted_one(
-    logits: torch.Tensor, tau: float, distance: Distance, beta: float
+    logits: torch.Tensor, tau: float, distance: Distance, beta: float, level: bool = False
 ) -> tuple[int, float, int]:
-    """Algorithm 1's argmax over the voxels with ``p >= beta * max p`` (exact scores)."""
+    """Algorithm 1's argmax over the voxels with ``p >= beta * max p`` (exact scores); with
+    ``level``, over those of them at the greedy voxel's height (its last index) only."""
     shape = tuple(logits.shape)
     greedy = _greedy(logits)
     mask = plausible(logits, beta)  # holds the greedy voxel: beta <= 1
+    if level:
+        k = greedy % shape[2]
+        mask[..., :k] = False
+        mask[..., k + 1 :] = False
     n_cand = int(mask.sum())
     cand = cand_idx = None
     if n_cand <= 2**16:  # the candidates' bounding box from their indices ...
@@ -737,7 +748,7 @@ class SelectorOutput:
     Attributes:
         index: the chosen voxel ``[*B, 3]`` (int64).
         score: ``[*B]`` (float32): the chosen voxel's neighbourhood probability ``S / 2**50``
-            (``"greedy"``, ``"exact"``, ``"restricted"``); for ``"sparse"`` the mass of the
+            (``"greedy"``, ``"exact"``, ``"restricted"``, ``"level"``); for ``"sparse"`` the mass of the
             kept actions only, as Algorithm 2 defines it; for ``"region"`` the probability of
             the chosen region.
         greedy_index: the argmax voxel ``[*B, 3]``.
@@ -774,7 +785,9 @@ def select_voxel(
         method: ``"greedy"`` (argmax), ``"exact"`` (Algorithm 1 over the whole grid),
             ``"sparse"`` (Algorithm 2), ``"restricted"`` (Algorithm 1's argmax over the voxels
             with ``p >= beta * max p`` only) or ``"region"`` (the most probable voxel of the
-            connected region of ``p >= region_threshold * max p`` holding the most probability).
+            connected region of ``p >= region_threshold * max p`` holding the most probability)
+            or ``"level"`` (``"restricted"`` over the voxels at the greedy voxel's height only:
+            the executed voxel never moves along z).
         tau: neighbourhood threshold, > 0, in voxels (``"squared"``: in voxels squared);
             ``None``: 5.0, or ``tau_cm`` converted. Not used by ``"region"``.
         distance: ``"euclidean"`` (``||a - a'|| < tau``, the released code) or ``"squared"``
@@ -791,8 +804,8 @@ def select_voxel(
             candidates, else the first in C order, as every method here) or ``"released"`` (any
             tie executes the most probable kept action, as the released code does; with a
             search step above 1 the greedy voxel is often not a candidate).
-        beta: ``"restricted"``: only voxels with ``p >= beta * max p`` (in ``[0, 1]``) are
-            scored. ``0`` is ``"exact"``; ``1`` keeps the maximal-logit voxels only, i.e.
+        beta: ``"restricted"``, ``"level"``: only voxels with ``p >= beta * max p`` (in
+            ``[0, 1]``) are scored. ``0`` is ``"exact"`` (``"level"``: on one height); ``1`` keeps the maximal-logit voxels only, i.e.
             ``"greedy"`` unless several voxels share the maximal logit (then the one of them
             with the largest ``S``). Ties in ``S``: as ``"exact"`` (below).
         region_threshold: ``"region"``: the voxels with ``p >= region_threshold * max p`` (in
@@ -810,7 +823,7 @@ def select_voxel(
     Returns:
         A :class:`SelectorOutput`.
 
-    Ties: ``"exact"``, ``"sparse"`` and ``"restricted"`` give a tie in ``S`` (exact integer sums)
+    Ties: ``"exact"``, ``"sparse"``, ``"restricted"`` and ``"level"`` give a tie in ``S`` (exact integer sums)
     to the greedy voxel when it is among the maximisers, else to the maximiser with the smallest
     flat (C-order) index. ``"region"`` gives a tie in region mass to the region holding the
     greedy voxel, else to the region whose first voxel (C order) comes first, and executes the
@@ -895,8 +908,10 @@ def select_voxel(
                 c, sc, gf = _select_sparse_one(
                     g, t, distance, d, search_step, alpha, top_k, center, ties
                 )
-            elif method == "restricted":
-                c, sc, gf = _select_restricted_one(g, t, distance, float(beta))
+            elif method in ("restricted", "level"):
+                c, sc, gf = _select_restricted_one(
+                    g, t, distance, float(beta), level=method == "level"
+                )
             else:
                 c, sc, gf = _select_region_one(g, float(region_threshold), connectivity)
             chosen.append(c)
@@ -1022,8 +1037,8 @@ class UncertaintyAwareSelector(TensorDictModuleBase):
       ``("action_index", "collision")`` ``[*B]`` — argmax of those heads (as the paper).
 
     Args:
-        method: ``"greedy"``, ``"exact"`` (default), ``"sparse"``, ``"restricted"`` or
-            ``"region"``; see :func:`select_voxel`.
+        method: ``"greedy"``, ``"exact"`` (default), ``"sparse"``, ``"restricted"``,
+            ``"region"`` or ``"level"``; see :func:`select_voxel`.
         tau: neighbourhood threshold in voxels (``None``: 5.0 with ``distance="euclidean"``,
             or ``tau_cm``).
         distance: ``"euclidean"`` (default, the released code) or ``"squared"`` (the paper).
@@ -1031,7 +1046,7 @@ class UncertaintyAwareSelector(TensorDictModuleBase):
         logits_key: where the (scaled) logits live; default ``"scaled_logits"``.
         discrete_heads: heads that stay argmax.
         search_size, search_step, alpha, top_k, center, ties: Algorithm 2's settings.
-        beta: ``"restricted"``'s plausibility fraction (default 0.3).
+        beta: ``"restricted"``'s and ``"level"``'s plausibility fraction (default 0.3).
         region_threshold, connectivity: ``"region"``'s settings (default 0.05, 6).
         tau_cm, search_size_cm: ``tau`` / ``D`` in centimetres (exclusive with ``tau`` /
             ``search_size``).
@@ -1184,7 +1199,7 @@ class UncertaintyAwareSelector(TensorDictModuleBase):
     def extra_repr(self) -> str:
         tau = f"tau_cm={self.tau_cm}" if self.tau_cm is not None else f"tau={self.tau}"
         extra = ""
-        if self.method == "restricted":
+        if self.method in ("restricted", "level"):
             extra = f", beta={self.select_kwargs['beta']}"
         elif self.method == "region":
             extra = (
