@@ -387,3 +387,73 @@ def test_bad_selector_values_and_temperature_files_end_in_one_error_line(
     assert len(err) == 1 and err[0].startswith("error: "), err
     assert names in err[0]
     assert not (tmp_path / "ev" / "episodes.jsonl").exists()
+
+
+def _profile(path: Path, entries: dict) -> Path:
+    from uatorchrl.deployment_profile import DeploymentProfile, TaskProfile
+
+    DeploymentProfile({t: TaskProfile(s) for t, s in entries.items()}).save(path)
+    return path
+
+
+def test_a_profile_gives_each_task_its_selector_and_fingerprint(tiny_checkpoint, tmp_path):
+    from uatorchrl.evaluation.store import fingerprint
+
+    temps = tmp_path / "temperatures.json"
+    TemperatureScaler(temperatures={TASK: 2.0, "PickCube-v1": 1.0}).save(temps)
+    base = [f"checkpoint={tiny_checkpoint}", f"temperatures={temps}"]
+    a = {TASK: {"method": "exact", "tau": 3.0}, "PickCube-v1": {"method": "greedy"}}
+    b = {**a, "PickCube-v1": {"method": "level", "tau": 5.0, "beta": 0.0}}
+
+    def resolved(entries, *extra, name="p.json"):
+        prof = _profile(tmp_path / name, entries)
+        return resolve(load_config(EvaluateConfig, None, [*base, f"profile={prof}", *extra]))
+
+    ra, rb = resolved(a), resolved(b, name="q.json")
+    assert ra["profile"] == a and ra["profile_file"] == str(tmp_path / "p.json")
+    plain = resolve(load_config(EvaluateConfig, None, base))
+    for s in ("ua-uncalibrated", "ua-calibrated"):
+        # another task's entry leaves a task's episodes valid; its own entry does not
+        assert fingerprint(ra, s, TASK) == fingerprint(rb, s, TASK)
+        assert fingerprint(ra, s, "PickCube-v1") != fingerprint(rb, s, "PickCube-v1")
+        assert fingerprint(ra, s, TASK) != fingerprint(plain, s, TASK)
+        with pytest.raises(ValueError, match="pass task="):
+            fingerprint(ra, s)
+    assert (
+        fingerprint(ra, "greedy", TASK) == fingerprint(plain, "greedy") == fingerprint(ra, "greedy")
+    )
+    # only the run's tasks count: a profile with more tasks is fine
+    assert resolved(a, f"tasks=[{TASK}]")["profile"] == {TASK: a[TASK]}
+    with pytest.raises(ConfigError, match=r"no entry for \['PickCube-v1'\].*uatorchrl tune"):
+        resolved({TASK: a[TASK]})
+    with pytest.raises(ConfigError, match="selector.tau would too: set one"):
+        resolved(a, "selector.tau=2")
+    sel = tmp_path / "selector.json"
+    sel.write_text(json.dumps({"chosen": {"tau": 2.0, "distance": "euclidean"}}))
+    with pytest.raises(ConfigError, match="selector_file would too"):
+        resolved(a, f"selector_file={sel}")
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(ConfigError, match="profile: .*bad.json"):
+        resolve(load_config(EvaluateConfig, None, [*base, f"profile={tmp_path / 'bad.json'}"]))
+
+
+@pytest.mark.sim
+def test_evaluate_with_a_profile_plays_each_task_s_own_selector(tiny_checkpoint, tmp_path):
+    """A profile run's episodes equal, digest for digest, runs of each task's selector alone."""
+    temps = tmp_path / "temperatures.json"
+    TemperatureScaler(temperatures={TASK: 2.0, "PickCube-v1": 0.5}).save(temps)
+    common = [f"checkpoint={tiny_checkpoint}", f"temperatures={temps}", "episodes=1",
+              "collector.max_keyframes=1", "collector.workers=1", "progress=false"]  # fmt: skip
+    prof = _profile(tmp_path / "profile.json", {TASK: {"method": "exact", "tau": 3.0},
+                                                "PickCube-v1": {"method": "greedy"}})  # fmt: skip
+
+    def rows(out, *extra):
+        assert run("evaluate", [*common, f"out={out}", *extra]) == 0
+        lines = (out / "episodes.jsonl").read_text().splitlines()
+        return {(r["task"], r["strategy"]): r["digest"] for r in map(json.loads, lines)}
+
+    tuned = rows(tmp_path / "tuned", f"profile={prof}", "strategies=[greedy,ua-calibrated]")
+    alone = rows(tmp_path / "alone", f"tasks=[{TASK}]", "selector.method=exact", "selector.tau=3",
+                 "strategies=[ua-calibrated]")  # fmt: skip
+    assert tuned[TASK, "ua-calibrated"] == alone[TASK, "ua-calibrated"]
+    assert tuned["PickCube-v1", "ua-calibrated"] == tuned["PickCube-v1", "greedy"]

@@ -377,6 +377,11 @@ class EvaluateConfig:
         "uatorchrl sweep's selector.json; its choice replaces selector.* (command line wins)",
         None,
     )
+    profile: str | None = _help(
+        "a deployment profile (uatorchrl tune): each task's own selector for the ua-* "
+        "strategies, in place of selector.* and selector_file",
+        None,
+    )
     tasks: list[str] | None = _help("null: the tasks the checkpoint was trained on", None)
     strategies: list[str] = _help(
         "greedy, ua-uncalibrated, ua-calibrated; any of them +abstain (needs abstain.*)",

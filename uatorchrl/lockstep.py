@@ -107,8 +107,9 @@ class LockstepPolicy(TensorDictModuleBase):
         self.strategies = list(policies)
         base = policies[lead]
         self.shared = TensorDictSequential(*base.module[:2])
-        self.stages = torch.nn.ModuleDict(
-            {s: TensorDictSequential(*p.module[2:]) for s, p in policies.items()}
+        # a list in strategy order: names are free text ("restricted-1.5"), module keys are not
+        self.stages = torch.nn.ModuleList(
+            [TensorDictSequential(*p.module[2:]) for p in policies.values()]
         )
         self.in_keys = list(self.shared.in_keys)
         self.out_keys = list(base.out_keys) + [LOCKSTEP_KEY]
@@ -118,8 +119,8 @@ class LockstepPolicy(TensorDictModuleBase):
         keys = set(tensordict.keys())
         shared = tensordict.select(*[k for k in _SHARED if k in keys])
         outs = {}
-        for s in self.strategies:
-            outs[s] = _outputs(self.stages[s](shared.copy()))  # shallow: logits not copied
+        for s, stage in zip(self.strategies, self.stages):
+            outs[s] = _outputs(stage(shared.copy()))  # shallow: logits not copied
         tensordict.update(outs[self.lead])
         others = {s: o for s, o in outs.items() if s != self.lead}
         if others:
@@ -183,7 +184,7 @@ class BranchingPolicy(LockstepPolicy):
         keys = set(work.keys())
         shared = work.select(*[k for k in _SHARED if k in keys])
         with CLOCK.stage("policy: temperature, selector, signals, decoder"):
-            outs = [_outputs(self.stages[s](shared.copy())) for s in self.strategies]
+            outs = [_outputs(stage(shared.copy())) for stage in self.stages]
         lead = tensordict.get(LEAD_KEY, None)
         n = batch.numel()
         if lead is None:

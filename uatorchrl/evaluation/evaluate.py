@@ -138,6 +138,35 @@ def _check_selector(selector: dict[str, Any]) -> None:
         ) from err
 
 
+def _resolve_profile(cfg: EvaluateConfig, tasks: list[str], explicit: set[str]):
+    """The deployment profile of ``cfg.profile``, checked against the run: it covers every task,
+    and no selector key or file competes with it."""
+    from uatorchrl.deployment_profile import load_profile
+
+    # the default config's selector file gives way; one set on the command line clashes
+    clash = sorted(k for k in explicit if k == "selector" or k.startswith("selector."))
+    if cfg.selector_file and "selector_file" in explicit:
+        clash.insert(0, "selector_file")
+    if clash:
+        given = ", ".join(clash)
+        raise ConfigError(
+            f"profile={cfg.profile} gives each task its selector; {given} would too: set one"
+        )
+    try:
+        profile = load_profile(cfg.profile)
+    except (OSError, ValueError) as err:
+        raise ConfigError(
+            f"profile: {err}; point it at a profile `uatorchrl tune` wrote (profile.json)"
+        ) from err
+    missing = [t for t in tasks if t not in profile.tasks]
+    if missing:
+        raise ConfigError(
+            f"profile={cfg.profile} has no entry for {missing} (it has {sorted(profile.tasks)}): "
+            f"tune them (`uatorchrl tune tasks=[{','.join(missing)}]`) or leave them out of tasks"
+        )
+    return profile
+
+
 def _check_positive(name: str, value: Any) -> None:
     if not isinstance(value, int) or value < 1:
         raise ConfigError(f"{name} must be a positive integer, got {value!r}: set {name}=N")
@@ -221,7 +250,8 @@ def resolve(cfg: EvaluateConfig) -> dict[str, Any]:
     selector = dataclasses.asdict(cfg.selector)
     explicit = set(getattr(cfg, "_overrides", ()))
     temperature_mode = None  # what the selector file's winner was chosen with (shared/per_head)
-    if cfg.selector_file:
+    profile = _resolve_profile(cfg, tasks, explicit) if cfg.profile else None
+    if cfg.selector_file and profile is None:
         sel_path = Path(cfg.selector_file)
         if not sel_path.is_file():
             raise ConfigError(
@@ -274,6 +304,11 @@ def resolve(cfg: EvaluateConfig) -> dict[str, Any]:
                 f"calibrate checkpoint={ckpt_path} tasks=[{','.join(missing)}]`"
             )
         have = "per_head" if scaler.per_head else "shared"
+        if profile is not None:
+            try:
+                profile.check_temperatures(scaler.per_head)
+            except ValueError as err:
+                raise ConfigError(f"profile={cfg.profile}: {err}") from err
         if temperature_mode is not None and temperature_mode != have:
             # the sweep and the online check chose the selector with these temperatures: the
             # other kind would deploy a setting nobody chose
@@ -313,6 +348,12 @@ def resolve(cfg: EvaluateConfig) -> dict[str, Any]:
         # the newer selector settings, only those the chosen method uses (so the fingerprints
         # of runs made before they existed stay valid)
         "selector_extra": selector_extra(selector) or None,
+        # a deployment profile: each task's selector (the ua-* fingerprints hash their task's
+        # entry in place of the keys above)
+        "profile": None
+        if profile is None
+        else {t: profile.tasks[t].selector for t in tasks},  # fmt: skip
+        "profile_file": cfg.profile,
         "workers": cfg.collector.workers,
         "backend": cfg.collector.backend,
         "ray_address": cfg.collector.ray_address,
@@ -472,7 +513,7 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
         keyframes = res.pop("keyframe_log", [])
         if isinstance(res.get("lockstep"), dict):
             res.pop("lockstep")  # run_episodes' per-strategy lockstep info, not provenance
-        row = {"strategy": strategy, "fingerprint": fingerprint(run, strategy), **res}
+        row = {"strategy": strategy, "fingerprint": fingerprint(run, strategy, res["task"]), **res}
         tag = {k: row[k] for k in ("task", "strategy", "seed", "fingerprint")}
         tag["signal_temperatures_sha256"] = run["signal_temperatures_sha256"]
         # the keyframes first: an episode line always has its keyframe block before it
@@ -481,13 +522,16 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
         rows.append(row)
 
     def policy_for(strategy: str):
+        help_ = help_kwargs if strategy != base_strategy(strategy) else {}
+        if run["profile"] is not None:  # each task's own selector, routed by "task"
+            return make_policy(actor, strategy, scaler=scaler, per_task=run["profile"], **help_)
         return make_policy(
             actor,
             strategy,
             scaler=scaler,
             distance=run["distance"],
             selection=run["selection"],
-            **(help_kwargs if strategy != base_strategy(strategy) else {}),
+            **help_,
             **sel_kwargs,
         )
 

@@ -103,19 +103,50 @@ for _base in BASE_STRATEGIES:
 fingerprints of episodes that did not use them stay what they were."""
 
 
-def fingerprint(run: dict[str, Any], strategy: str) -> str:
-    """A short hash of the settings an episode of ``strategy`` depends on."""
+# the run-wide selector keys a deployment profile replaces, per task, in a fingerprint
+_SELECTOR_KEYS = ("tau", "distance", "selection", "search_size", "selector_extra")
+
+
+def fingerprint(run: dict[str, Any], strategy: str, task: str | None = None) -> str:
+    """A short hash of the settings an episode of ``strategy`` (on ``task``) depends on.
+
+    With a deployment profile (``run["profile"]``: ``{task: selector settings}``) an
+    uncertainty-aware strategy's episode depends on its own task's entry instead of the
+    run-wide selector keys, so ``task`` is then required: another task's entry, or a task added
+    to the profile, leaves it valid.
+
+    Raises:
+        ValueError: a profile run without ``task`` for an uncertainty-aware strategy.
+    """
     data = {k: run.get(k) for k in FINGERPRINT_KEYS[strategy]}
     data.update({k: run[k] for k in OPTIONAL_FINGERPRINT_KEYS[strategy] if run.get(k) is not None})
+    profile = run.get("profile")
+    if profile is not None and "tau" in FINGERPRINT_KEYS[strategy]:
+        if task is None:
+            raise ValueError(f"a profile run's {strategy} fingerprint is per task: pass task=")
+        for k in _SELECTOR_KEYS:
+            data.pop(k, None)
+        data["profile_selector"] = profile[task]
     blob = json.dumps(data, sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
+def _prints(run: dict[str, Any]) -> dict[tuple[str, str], str]:
+    return {(t, s): fingerprint(run, s, t) for s in run["strategies"] for t in run["tasks"]}
+
+
 def write_run_file(out: Path, run: dict[str, Any]) -> None:
-    """``<out>/run.json``: the resolved settings and the strategies' fingerprints (atomic)."""
+    """``<out>/run.json``: the resolved settings and the strategies' fingerprints (atomic):
+    ``{strategy: fingerprint}``, or ``{strategy: {task: fingerprint}}`` where they differ by
+    task (a deployment profile)."""
     out.mkdir(parents=True, exist_ok=True)
     tmp = out / (RUN_FILE + ".tmp")
-    prints = {s: fingerprint(run, s) for s in run["strategies"]}
+    prints: dict[str, Any] = {}
+    for (t, s), fp in _prints(run).items():
+        prints.setdefault(s, {})[t] = fp
+    prints = {
+        s: next(iter(v.values())) if len(set(v.values())) == 1 else v for s, v in prints.items()
+    }
     tmp.write_text(json.dumps({"fingerprints": prints, "config": run}, indent=1, default=str))
     os.replace(tmp, out / RUN_FILE)
 
@@ -123,18 +154,13 @@ def write_run_file(out: Path, run: dict[str, Any]) -> None:
 def current_rows(run: dict[str, Any], rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """The rows that belong to this run (matching fingerprint, task and seed), the last one per
     ``(task, strategy, seed)``."""
-    prints = {s: fingerprint(run, s) for s in run["strategies"]}
+    prints = _prints(run)
     seeds = set(run["seeds"])
     keep: dict[tuple[str, str, int], dict[str, Any]] = {}
     for r in rows:
-        s = r.get("strategy")
-        if (
-            s in prints
-            and r.get("fingerprint") == prints[s]
-            and r.get("task") in run["tasks"]
-            and r.get("seed") in seeds
-        ):
-            keep[(r["task"], s, r["seed"])] = r
+        key = (r.get("task"), r.get("strategy"))
+        if key in prints and r.get("fingerprint") == prints[key] and r.get("seed") in seeds:
+            keep[(r["task"], r["strategy"], r["seed"])] = r
     return list(keep.values())
 
 
