@@ -33,6 +33,14 @@
 #   var_report       the second study's analysis (docs/results/distractors/study.json, its
 #                    gain_per_task.png and the second variation's), docs/results/variations.json,
 #                    success_vs_magnitude.png
+# The third study (docs/study-plan.md, "a selector tuned per task"), after the first:
+#   tune             greedy and 7 candidate selectors on calib seeds 1,002,000-079, successive
+#                    elimination and the guard -> TUNED/profile.json with the evidence
+#   tune_freeze      the finished profile -> $CAL/profile.json (commit it before tuned_study)
+#   tuned_study      greedy, tuned (ua-calibrated with the profile) and tuned-uncalibrated on test
+#                    seeds 2,000,150+: all three on 100 per task, greedy and tuned on 200
+#   tuned_global     the first study's selector on every task (its ua-calibrated), first 100
+#   tuned_report     docs/results/tuned_study.json and its gain-per-task figure
 # The var_* stages from var_calib_demos on take VARIATION (default distractors); run them again
 # with VARIATION=$(cat outputs/ten_task/variations/second_variation) if var_choose names one.
 # Environment: CKPT, CAL, OUT, RESULTS (below), NICE (default 0), WORKERS (collector workers,
@@ -349,6 +357,48 @@ stage_var_report() {
     variations_out="$RESULTS/variations.json"
 }
 
+TUNED=$OUT/tune
+TUNED_STUDY=$OUT/tuned_study
+TUNED_SEEDS=(seed_offset=150 split=test)
+
+stage_tune() {
+  run "$U" tune checkpoint="$CKPT" temperatures="$CAL/temperatures.json" "tasks=$(kept_tasks)" \
+    seed_offset=2000 "looks=[20,40,60,80]" alpha=0.1 guard_alpha=0.05 \
+    "max_keyframes_per_task=$CUTS" workers="$WORKERS" out="$TUNED"
+}
+
+stage_tune_freeze() {
+  # only a finished tuning: every task decided (tune.json is written when the races are done)
+  py "import json,sys; d=json.load(open(sys.argv[1]))
+kept=sys.argv[2].strip('[]').split(',')
+assert sorted(d['tasks']) == sorted(kept), f'tune.json decides {sorted(d[\"tasks\"])}, not {kept}'" \
+    "$TUNED/tune.json" "$(kept_tasks)"
+  mkdir -p "$CAL"
+  cp "$TUNED/profile.json" "$CAL/profile.json"
+}
+
+stage_tuned_study() {
+  [ -f "$CAL/profile.json" ] || { echo "no $CAL/profile.json: run tune_freeze" >&2; exit 1; }
+  local args=(checkpoint="$CKPT" temperatures="$CAL/temperatures.json" profile="$CAL/profile.json"
+    "tasks=$(kept_tasks)" "${TUNED_SEEDS[@]}" "${POOL[@]}" out="$TUNED_STUDY")
+  # the secondaries' 100 seeds first, every arm in one branching run; then the primary's 200
+  run "$U" evaluate "${args[@]}" episodes=100 "strategies=[greedy,ua-calibrated,ua-uncalibrated]"
+  run "$U" evaluate "${args[@]}" episodes=200 "strategies=[greedy,ua-calibrated]"
+}
+
+stage_tuned_global() {
+  run "$U" evaluate checkpoint="$CKPT" temperatures="$CAL/temperatures.json" \
+    selector_file="$CAL/selector.json" "tasks=$(kept_tasks)" "${TUNED_SEEDS[@]}" episodes=100 \
+    "strategies=[ua-calibrated]" "${POOL[@]}" out="$OUT/tuned_global"
+}
+
+stage_tuned_report() {
+  run "$U" study \
+    "arms=[greedy=$TUNED_STUDY:greedy,tuned=$TUNED_STUDY:ua-calibrated,tuned-uncalibrated=$TUNED_STUDY:ua-uncalibrated,global=$OUT/tuned_global:ua-calibrated]" \
+    "primary=[tuned vs greedy]" "secondary=[tuned vs global,tuned vs tuned-uncalibrated]" \
+    secondary_seeds=100 profile="$CAL/profile.json" out="$RESULTS/tuned_study.json"
+}
+
 ALL=(policy calib_demos calibrate sweep online screen calib_rollouts failure_calib study released
   quality report test_demos failure)
 stages=("$@")
@@ -356,7 +406,8 @@ stages=("$@")
 for s in "${stages[@]}"; do
   if ! declare -F "stage_$s" >/dev/null; then
     echo "unknown stage '$s'; stages: ${ALL[*]}; var_experts var_degradation var_choose" \
-      "var_calib_demos var_calibrate var_sweep var_online var_study var_report" >&2
+      "var_calib_demos var_calibrate var_sweep var_online var_study var_report;" \
+      "tune tune_freeze tuned_study tuned_global tuned_report" >&2
     exit 2
   fi
 done

@@ -239,3 +239,44 @@ def test_every_stage_is_a_valid_command_wired_to_the_files_before_it(study):
     )
     res = run("screen")
     assert res.returncode != 0 and "unknown config key 'episods'" in res.stderr
+
+
+def test_the_third_study_s_stages_tune_freeze_and_run_on_the_registered_seeds(study):
+    run, commands, p = study
+    cal, out = p["CAL"], p["OUT"]
+    screened = {"PickCube-v1": 20, "PushCube-v1": 3, "PullCubeTool-v1": 0}
+    _write(out / "screen" / "results.json",
+           {"per_task": {t: {"greedy": {"episodes": 30, "success": s / 30}}
+                         for t, s in screened.items()}})  # fmt: skip
+    res = run("tune")
+    assert res.returncode == 0, res.stderr
+    (tune,) = commands()
+    a = _args(tune)
+    assert tune[0] == "tune" and a["tasks"] == "[PickCube-v1,PushCube-v1]"
+    assert (a["seed_offset"], a["looks"], a["alpha"], a["guard_alpha"]) == (
+        "2000", "[20,40,60,80]", "0.1", "0.05")  # fmt: skip
+    assert yaml.safe_load(a["max_keyframes_per_task"])["PickCube-v1"] == 6
+    # freezing refuses an unfinished tuning (tune.json is written when every race is done)
+    res = run("tune_freeze")
+    assert res.returncode != 0 and not (cal / "profile.json").exists()
+    _write(out / "tune" / "tune.json", {"tasks": {"PickCube-v1": {}}})
+    res = run("tune_freeze")
+    assert res.returncode != 0 and "not ['PickCube-v1', 'PushCube-v1']" in res.stderr
+    _write(out / "tune" / "tune.json", {"tasks": {"PickCube-v1": {}, "PushCube-v1": {}}})
+    _write(out / "tune" / "profile.json", {"format": "uatorchrl-deployment-profile"})
+    assert run("tune_freeze").returncode == 0 and (cal / "profile.json").is_file()
+    res = run("tuned_study", "tuned_global", "tuned_report")
+    assert res.returncode == 0, res.stderr
+    first, second, glob, rep = commands()
+    for c, n, strategies in [(first, "100", "[greedy,ua-calibrated,ua-uncalibrated]"),
+                             (second, "200", "[greedy,ua-calibrated]")]:  # fmt: skip
+        a = _args(c)
+        assert (a["split"], a["seed_offset"], a["episodes"]) == ("test", "150", n)
+        assert a["strategies"] == strategies and a["profile"] == f"{cal}/profile.json"
+        assert a["out"] == f"{out}/tuned_study" and a["collector.branching"] == "true"
+    g = _args(glob)
+    assert (g["seed_offset"], g["episodes"], g["strategies"]) == ("150", "100", "[ua-calibrated]")
+    assert g["selector_file"] == f"{cal}/selector.json"
+    r = _args(rep)
+    assert r["primary"] == "[tuned vs greedy]" and r["secondary_seeds"] == "100"
+    assert r["out"] == f"{p['RESULTS']}/tuned_study.json" and r["profile"] == f"{cal}/profile.json"

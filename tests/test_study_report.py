@@ -509,3 +509,25 @@ def test_gain_figure_keeps_long_labels_inside(folders, tmp_path, monkeypatch):
     report.plot_gain_per_task(doc, tmp_path / "g.png", a=long_a, b=long_b)
     assert seen and (tmp_path / "g.png").stat().st_size > 10_000
     assert report.gain_label("ua-calibrated", "greedy") == "ua-calibrated - greedy (points)"
+
+
+def test_a_tuned_study_carries_each_task_s_profile_and_its_evidence(folders, tmp_path, capsys):
+    from uatorchrl.deployment_profile import DeploymentProfile, TaskProfile
+
+    root, _ = folders
+    entries = {t: TaskProfile({"method": "greedy"}, evidence={"p_guard": 0.3}) for t in TASKS}
+    entries[TASKS[0]] = TaskProfile({"method": "exact", "tau": 5.0}, evidence={"p_guard": 0.01})
+    prof = DeploymentProfile(entries).save(tmp_path / "profile.json")
+    out = tmp_path / "tuned_study.json"
+    arms = f"arms=[greedy={root / 'main'},tuned={root / 'main'}:ua-calibrated]"
+    base = ["study", arms, "primary=[tuned vs greedy]", "secondary=[]", f"out={out}",
+            "bootstrap=200", "temperatures=null"]  # fmt: skip
+    assert main([*base, f"profile={prof}"]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["profiles"][TASKS[0]] == {
+        "selector": {"method": "exact", "tau": 5.0}, "temperature_mode": "shared",
+        "evidence": {"p_guard": 0.01}}  # fmt: skip
+    assert set(doc["profiles"]) == set(TASKS)
+    DeploymentProfile({TASKS[0]: entries[TASKS[0]]}).save(tmp_path / "short.json")
+    assert main([*base, f"profile={tmp_path / 'short.json'}"]) == 2
+    assert "no entry for the study's tasks" in capsys.readouterr().err

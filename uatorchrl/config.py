@@ -550,6 +550,11 @@ class StudyConfig:
     quality_out: str = _help(
         "where quality.json goes (gain_vs_quality.png beside it)", "docs/results/quality.json"
     )
+    profile: str | None = _help(
+        "the deployment profile a tuned arm deployed (study.json's profiles: each task's "
+        "selector and the evidence that chose it); null: none",
+        None,
+    )
     bootstrap: int = _help("paired-bootstrap resamples", 10000)
     seed: int = _help("bootstrap seed", 0)
     out: str = _help("where study.json goes (the figure beside it)", "docs/results/study.json")

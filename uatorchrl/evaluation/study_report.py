@@ -836,6 +836,32 @@ def _write_json(path: str | os.PathLike, doc: Mapping[str, Any]) -> Path:
     return path
 
 
+def _profiles(path: str, tasks: list[str]) -> dict[str, Any]:
+    """study.json's ``profiles``: per task, the deployment profile's selector and the evidence
+    that chose it (``uatorchrl tune``'s calib counts, p-value, episodes per candidate).
+
+    Raises:
+        ConfigError: an unreadable profile, or one without an entry for a task of the study.
+    """
+    from uatorchrl.deployment_profile import load_profile
+
+    try:
+        profile = load_profile(path)
+    except (OSError, ValueError) as err:
+        raise ConfigError(f"profile: {err}") from err
+    missing = [t for t in tasks if t not in profile.tasks]
+    if missing:
+        raise ConfigError(f"profile {path} has no entry for the study's tasks {missing}")
+    return {
+        t: {
+            "selector": dict(profile.tasks[t].selector),
+            "temperature_mode": profile.tasks[t].temperature_mode,
+            "evidence": dict(profile.tasks[t].evidence),
+        }
+        for t in tasks
+    }
+
+
 def study(cfg) -> dict[str, Any]:
     """``uatorchrl study``: write ``cfg.out`` (``study.json``) and ``gain_per_task.png`` beside it
     (the first comparison; ``cfg.gain_figures``: ``gain_per_task_<a>_vs_<b>.png`` for others);
@@ -887,6 +913,8 @@ def study(cfg) -> dict[str, Any]:
                 folder, strategy, baselines[b], tasks=list(doc["tasks"]), blocks=blocks[key]
             )
         doc["selector_moves"] = moves
+    if getattr(cfg, "profile", None):
+        doc["profiles"] = _profiles(cfg.profile, list(doc["tasks"]))
     gain_figures = [parse_comparison(spec) for spec in cfg.gain_figures]
     for spec, (a, b) in zip(cfg.gain_figures, gain_figures):
         if not any((c["a"], c["b"]) == (a, b) for c in doc["comparisons"]):
