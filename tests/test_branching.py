@@ -397,11 +397,12 @@ def test_evaluate_records_branching_results_as_rows(tiny_checkpoint, tmp_path, m
     from uatorchrl.evaluation.evaluate import evaluate, resolve
     from uatorchrl.evaluation.store import fingerprint, read_keyframes
 
-    calls, cuts = [], []
+    calls, cuts, limits = [], [], []
 
-    def fake(pending, policies, *, workers, max_keyframes, env_kwargs, on_episode):
+    def fake(pending, policies, *, workers, max_keyframes, env_kwargs, on_episode, episode_timeout):
         calls.append((dict(pending), list(policies), workers))
         cuts.append(max_keyframes)
+        limits.append(episode_timeout)
         for (task, strategy), seeds in pending.items():
             for seed in seeds:
                 log = [{"keyframe": 0, "max_prob": 0.5, "planning_failed": False}]
@@ -414,6 +415,7 @@ def test_evaluate_records_branching_results_as_rows(tiny_checkpoint, tmp_path, m
     cfg = _config(tiny_checkpoint, tmp_path, "tasks=[PickCube-v1,PushCube-v1]")
     result = evaluate(cfg)
     ((pending, strategies, workers),) = calls  # one pool for every task and strategy
+    assert limits == [1800.0]  # collector.episode_timeout_s's default reaches the pool
     assert len(pending) == 6 and strategies == ["greedy", "ua-uncalibrated", "ua-calibrated"]
     out = tmp_path / "ev"
     rows = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]

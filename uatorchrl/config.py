@@ -149,6 +149,11 @@ class CollectorConfig:
         "actions differ, then branch off it (identical results, faster; local backend, no video)",
         False,
     )
+    episode_timeout_s: float | None = _help(
+        "branching: seconds an episode may run before its worker counts as hung (the run then "
+        "stops, naming task and seed); null: no limit",
+        1800.0,
+    )
 
 
 @dataclass
@@ -436,6 +441,9 @@ class OnlineCheckConfig:
         "candidates within this many episodes per task of the best are tied", 1.0
     )
     workers: int = _help("collector worker processes (branching)", 2)
+    episode_timeout_s: float | None = _help(
+        "seconds an episode may run before its worker counts as hung (null: no limit)", 1800.0
+    )
     max_keyframes: int | None = _help("keyframes after which an episode is cut", None)
     max_keyframes_per_task: dict[str, int] = _help(
         "per-task cuts overriding max_keyframes for the tasks named", factory=dict
@@ -482,6 +490,9 @@ class TuneConfig:
         "the guard: the winner replaces greedy only if its one-sided McNemar p < this", 0.05
     )
     workers: int = _help("collector worker processes (branching)", 2)
+    episode_timeout_s: float | None = _help(
+        "seconds an episode may run before its worker counts as hung (null: no limit)", 1800.0
+    )
     max_keyframes: int | None = _help("keyframes after which an episode is cut", None)
     max_keyframes_per_task: dict[str, int] = _help(
         "per-task cuts overriding max_keyframes for the tasks named", factory=dict

@@ -41,13 +41,14 @@ Examples:
 from __future__ import annotations
 
 from collections.abc import Mapping
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 
 from uatorchrl.envs.keyframe_env import HELP_KEY
-from uatorchrl.envs.study_env import ITEM_KEY, LEAD_KEY
+from uatorchrl.envs.study_env import ITEM_KEY, LEAD_KEY, report_error
 from uatorchrl.profiling import CLOCK
 
 __all__ = ["LOCKSTEP_KEY", "BranchingPolicy", "LockstepPolicy", "agrees"]
@@ -169,8 +170,19 @@ class BranchingPolicy(LockstepPolicy):
         super().__init__(policies, lead=next(iter(policies), None))
         self.in_keys = list(self.shared.in_keys) + [LEAD_KEY]
         self._blank: TensorDictBase | None = None
+        # a queue (a manager's) on which an exception of the forward pass is reported before
+        # it ends the worker (run_branching sets it; the main process quotes the report)
+        self.errors: Any = None
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        try:
+            return self._forward(tensordict)
+        except Exception as err:
+            task = tensordict["task"] if "task" in tensordict.keys() else "?"  # str(s), not data
+            report_error(self.errors, err, f"the policy's forward pass on {task}")
+            raise
+
+    def _forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch = tensordict.batch_size
         item = tensordict.get(ITEM_KEY, None)
         idle = item is not None and bool((item < 0).all())

@@ -988,11 +988,15 @@ def freeze_worker_heap(*, main_too: bool = False) -> None:
 
 
 def _die_with_parent() -> None:
-    """In a collector's worker process: ask Linux to SIGTERM this process when its parent dies.
+    """In a worker process (a collector's, a manager's server): ask Linux to SIGKILL this
+    process when its parent dies.
 
     A ``kill -9`` of an evaluation otherwise leaves its collector workers running on (two lived
-    ~45 s at 85 % CPU here); with this they end at once. A no-op where ``prctl`` does not exist,
-    and in the main process (it only matters in processes whose parent can vanish).
+    ~45 s at 85 % CPU here); with SIGTERM, busy workers still took over 10 s (torchrl's worker
+    loop finishes its step first); SIGKILL ends them at once, and with them the last holders of
+    multiprocessing's resource-tracker pipe, so the tracker ends too. A no-op where ``prctl``
+    does not exist, and in the main process (it only matters in processes whose parent can
+    vanish).
     """
     import multiprocessing
 
@@ -1004,6 +1008,6 @@ def _die_with_parent() -> None:
 
         libc = ctypes.CDLL(None, use_errno=True)
         pr_set_pdeathsig = 1
-        libc.prctl(pr_set_pdeathsig, signal.SIGTERM, 0, 0, 0)
+        libc.prctl(pr_set_pdeathsig, signal.SIGKILL, 0, 0, 0)
     except (OSError, AttributeError):
         pass

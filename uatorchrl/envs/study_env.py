@@ -67,7 +67,9 @@ __all__ = [
     "ReplayError",
     "StudyEnv",
     "make_study_env",
+    "report_error",
     "spec_signature",
+    "worker_error_report",
 ]
 
 STUDY_KEY = "study"
@@ -76,6 +78,35 @@ ITEM_KEY = (STUDY_KEY, "item")
 LEAD_KEY = (STUDY_KEY, "lead")
 """``[1]`` int64: the index of the strategy whose action the policy executes."""
 IDLE_ITEM = -1
+
+
+def worker_error_report(err: BaseException, where: str) -> str:
+    """One line naming an exception a worker raised: its type, message and the last frame of
+    its traceback (``file:line in function``), and ``where`` it happened.
+
+    Examples:
+        >>> try:
+        ...     {}["x"]
+        ... except KeyError as e:
+        ...     worker_error_report(e, "PickCube-v1 seed 7").split(" (at ")[0]
+        "KeyError: 'x' [PickCube-v1 seed 7]"
+    """
+    import traceback
+
+    tb = traceback.extract_tb(err.__traceback__)
+    at = f" (at {tb[-1].filename}:{tb[-1].lineno} in {tb[-1].name})" if tb else ""
+    return f"{type(err).__name__}: {err} [{where}]{at}"
+
+
+def report_error(errors: Any, err: BaseException, where: str) -> None:
+    """Put :func:`worker_error_report` of ``err`` on the ``errors`` queue (a manager's: the main
+    process quotes it); a queue that is gone is ignored (the exception goes on regardless)."""
+    if errors is None or isinstance(err, KeyboardInterrupt):
+        return
+    try:
+        errors.put(worker_error_report(err, where))
+    except Exception:  # noqa: BLE001 - the main process may be gone
+        pass
 
 
 class ReplayError(RuntimeError):
@@ -114,6 +145,9 @@ class StudyEnv(EnvBase):
         env_kwargs: extra :class:`~uatorchrl.envs.keyframe_env.ManiSkillKeyframeEnv` arguments,
             for every task (not ``episode_seeds`` or videos: the items name the seeds).
         poll_seconds: how long a reset waits for an item before it returns an idle episode.
+        errors: a queue (a manager's) on which an exception escaping a reset or a step is
+            reported (:func:`worker_error_report`) before it ends the worker, so the main
+            process can quote it; ``None``: no report.
 
     Raises:
         ValueError: no tasks, ``env_kwargs`` with seeds or videos, an item of a task not in
@@ -132,8 +166,10 @@ class StudyEnv(EnvBase):
         max_keyframes: int | Mapping[str, int] | None = None,
         env_kwargs: Mapping[str, Any] | None = None,
         poll_seconds: float = 0.2,
+        errors: Any = None,
     ) -> None:
         super().__init__(device="cpu", batch_size=torch.Size([]))
+        self.errors = errors
         self.tasks = list(dict.fromkeys(tasks))
         if not self.tasks:
             raise ValueError("StudyEnv needs at least one task")
@@ -220,7 +256,18 @@ class StudyEnv(EnvBase):
         return item
 
     # ------------------------------------------------------------------ reset / step
+    def _where(self) -> str:
+        item = self._item
+        return "a worker" if item is None else f"{item['task']} seed {item['seed']}"
+
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        try:
+            return self._reset_item()
+        except Exception as err:
+            report_error(self.errors, err, self._where())
+            raise
+
+    def _reset_item(self) -> TensorDictBase:
         CLOCK.dump()  # the episodes so far (a no-op unless the stage clock is on)
         with CLOCK.stage("wait for work"):
             item = self._take()
@@ -262,6 +309,13 @@ class StudyEnv(EnvBase):
         return td
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        try:
+            return self._step_item(tensordict)
+        except Exception as err:
+            report_error(self.errors, err, self._where())
+            raise
+
+    def _step_item(self, tensordict: TensorDictBase) -> TensorDictBase:
         env = self._current
         if env is None:  # an idle episode: ends here, nothing simulated
             out = self._idle.clone()

@@ -72,15 +72,18 @@ import functools
 import hashlib
 import itertools
 import multiprocessing
+import threading
 import time
 import warnings
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from multiprocessing.managers import SyncManager
 from typing import Any
 
 import torch
 from tensordict import TensorDictBase
 
+from uatorchrl.envs.keyframe_env import _die_with_parent
 from uatorchrl.envs.study_env import ITEM_KEY, make_study_env
 from uatorchrl.evaluation.rollout import (
     _CHANGED_KEYS,
@@ -93,7 +96,11 @@ from uatorchrl.evaluation.rollout import (
 from uatorchrl.lockstep import _DISCRETE, HELP_KEY, LOCKSTEP_KEY, BranchingPolicy, agrees
 from uatorchrl.profiling import CLOCK
 
-__all__ = ["BranchBook", "BranchDivergenceError", "run_branching"]
+__all__ = ["DEFAULT_EPISODE_TIMEOUT", "BranchBook", "BranchDivergenceError", "run_branching"]
+
+DEFAULT_EPISODE_TIMEOUT = 1800.0
+"""Seconds an episode may run before its worker counts as hung: generous, the longest study
+episodes (16 keyframes with a replayed prefix) take about 2 minutes on a 2-core machine."""
 
 _OBS_KEYS = (
     ("observation", "point_cloud", "xyz"),
@@ -189,6 +196,7 @@ class BranchBook:
         self._children: collections.deque[int] = collections.deque()
         self.expected = 0
         self.delivered = 0
+        self.handed: dict[int, float] = {}  # item id -> when it was handed out (not finished)
         for task in self.tasks:
             seeds = sorted(set().union(*(v for (t, _), v in wanted.items() if t == task)))
             for seed in seeds:
@@ -226,6 +234,7 @@ class BranchBook:
         if not queue:
             return None
         node = self.nodes[queue.popleft()]
+        self.handed[node.id] = time.perf_counter()
         return {
             "id": node.id,
             "task": node.task,
@@ -339,6 +348,7 @@ class BranchBook:
         self, node: _Node, keyframes: int, success: bool, truncated: bool, asked: bool = False
     ):
         del self.nodes[node.id]
+        self.handed.pop(node.id, None)
         digest = node.digest.hexdigest()[:16]
         elapsed = round(time.perf_counter() - self._t0, 2)
         out = []
@@ -376,6 +386,7 @@ def run_branching(
     on_episode: Callable[[str, dict[str, Any]], None] | None = None,
     progress: Any = None,
     poll_seconds: float = 0.2,
+    episode_timeout: float | None = DEFAULT_EPISODE_TIMEOUT,
 ) -> dict[tuple[str, str], list[dict[str, Any]]]:
     """Run every pending ``(task, strategy, seed)`` on one worker pool, branching (module doc).
 
@@ -392,6 +403,10 @@ def run_branching(
         on_episode: called with ``(strategy, result)`` as each strategy's episode ends.
         progress: an object with ``update(n)`` (a tqdm bar), advanced per result.
         poll_seconds: how long an idle worker waits for work before it reports in.
+        episode_timeout: seconds a work item (one episode, from when it is handed out) may run
+            before its worker counts as hung: the workers are then killed and the run stops
+            with an :class:`EvaluationError` naming the task, the seed and the limit. ``None``:
+            no limit.
 
     Returns:
         ``(task, strategy) -> results`` in the order they finished, one per pending seed; each
@@ -399,10 +414,11 @@ def run_branching(
         strategy alone, plus ``"branch"`` (see :class:`BranchBook`).
 
     Raises:
-        ValueError: a pending strategy without a policy, ``workers < 1``.
+        ValueError: a pending strategy without a policy, ``workers < 1``, a timeout <= 0.
         BranchDivergenceError: a branch that did not reproduce its parent's episode.
-        EvaluationError: a worker that failed; the results already handed to ``on_episode``
-            stand.
+        EvaluationError: a worker that failed (the message quotes the exception the worker
+            raised: type, message, last frame, task and seed) or hung past
+            ``episode_timeout``; the results already handed to ``on_episode`` stand.
 
     Examples:
         >>> from uatorchrl.policy import make_policy
@@ -417,15 +433,23 @@ def run_branching(
 
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
+    if episode_timeout is not None and not episode_timeout > 0:
+        raise ValueError(f"episode_timeout must be > 0 seconds or None, got {episode_timeout!r}")
     policy = policies if isinstance(policies, BranchingPolicy) else BranchingPolicy(policies)
     book = BranchBook(pending, policy.strategies)
     results: dict[tuple[str, str], list[dict[str, Any]]] = {key: [] for key in pending}
     if book.finished:
         return results
     workers = min(workers, book.expected)
-    manager = multiprocessing.get_context("spawn").Manager()
+    # the manager's server process ends with this one (a SIGKILL of the evaluation otherwise
+    # left it, and with it multiprocessing's resource tracker, running on)
+    manager = SyncManager(ctx=multiprocessing.get_context("spawn"))
+    manager.start(initializer=_die_with_parent)
+    hung: list[tuple[str, int, float]] = []
+    stop_watch = threading.Event()
     try:
-        work = manager.Queue()
+        work, errors = manager.Queue(), manager.Queue()
+        policy.errors = errors  # the workers report what they raise here
         for _ in range(workers):
             item = book.next_item()
             if item is not None:
@@ -437,22 +461,52 @@ def run_branching(
             max_keyframes=max_keyframes,
             env_kwargs=env_kwargs,
             poll_seconds=poll_seconds,
+            errors=errors,
         )
-        collector = MultiAsyncCollector(
-            [make] * workers,
-            policy,
-            frames_per_batch=1,
-            total_frames=-1,
-            exploration_type=InteractionType.DETERMINISTIC,
-            weight_updater=FrozenPolicy(),  # no weight-sync scheme in the workers (see there)
-        )
+        try:
+            collector = MultiAsyncCollector(
+                [make] * workers,
+                policy,
+                frames_per_batch=1,
+                total_frames=-1,
+                exploration_type=InteractionType.DETERMINISTIC,
+                weight_updater=FrozenPolicy(),  # no weight-sync scheme in the workers (see there)
+            )
+        except Exception as err:  # a worker's start-up (env build, first forward) raised
+            first = str(err).strip().splitlines()[0] if str(err).strip() else ""
+            raise _failed(
+                book, f"a collector worker failed to start: {type(err).__name__}: {first}"
+            ) from err
+        finally:
+            policy.errors = None
+        if episode_timeout is not None:
+            threading.Thread(
+                target=_watch,
+                args=(book, collector, float(episode_timeout), hung, stop_watch),
+                daemon=True,
+            ).start()
         try:
             it = iter(collector)
             while not book.finished:
                 try:
                     batch = next(it)
                 except Exception as err:
-                    raise _failed(book, f"a collector worker failed ({err})") from err
+                    if hung:
+                        task, seed, ran = hung[0]
+                        raise _failed(
+                            book,
+                            f"the episode of {task} seed {seed} ran {ran:.0f} s, past the "
+                            f"episode time limit of {episode_timeout:g} s: its worker counted "
+                            "as hung and the workers were stopped (if such episodes are "
+                            "expected, raise collector.episode_timeout_s)",
+                        ) from err
+                    reports = _drain(errors)
+                    why = (
+                        f"a collector worker raised {reports[0]}"
+                        if reports
+                        else f"a collector worker failed ({err})"
+                    )
+                    raise _failed(book, why) from err
                 for task, strategy, res in book.add(batch):
                     results.setdefault((task, strategy), []).append(res)
                     if on_episode is not None:
@@ -465,6 +519,7 @@ def run_branching(
                         break
                     work.put(item)
         finally:
+            stop_watch.set()
             for _ in range(workers):
                 work.put(None)  # a worker waiting for work gets an idle episode, then stops
             try:
@@ -476,6 +531,35 @@ def run_branching(
         CLOCK.role = "main"
         CLOCK.dump()  # the main process's peak memory (a no-op unless the stage clock is on)
     return results
+
+
+def _drain(errors: Any) -> list[str]:
+    """The worker error reports on the queue so far (a short wait: the report may be in
+    flight while the worker's death is already seen)."""
+    out = []
+    deadline = time.monotonic() + 2.0
+    while True:
+        try:
+            out.append(errors.get(timeout=max(0.0, deadline - time.monotonic()) if not out else 0))
+        except Exception:  # noqa: BLE001 - queue.Empty, or a manager that is gone
+            return out
+
+
+def _watch(book: BranchBook, collector, limit: float, hung: list, stop: threading.Event) -> None:
+    """Kill the collector's workers when a work item has run longer than ``limit`` seconds;
+    the main loop then sees a dead worker and names the item (``hung``)."""
+    while not stop.wait(min(5.0, limit / 4)):
+        now = time.perf_counter()
+        for nid, handed in list(book.handed.items()):
+            node = book.nodes.get(nid)
+            if node is not None and now - handed > limit:
+                hung.append((node.task, node.seed, now - handed))
+                for proc in getattr(collector, "procs", []):
+                    try:
+                        proc.kill()
+                    except Exception:  # noqa: BLE001 - already gone
+                        pass
+                return
 
 
 def _failed(book: BranchBook, why: str) -> EvaluationError:

@@ -211,6 +211,11 @@ def resolve(cfg: EvaluateConfig) -> dict[str, Any]:
         raise ConfigError(str(exc)) from exc
     _check_positive("episodes", cfg.episodes)
     _check_positive("collector.workers", cfg.collector.workers)
+    limit = cfg.collector.episode_timeout_s
+    if limit is not None and not limit > 0:
+        raise ConfigError(
+            f"collector.episode_timeout_s must be > 0 seconds or null (no limit), got {limit!r}"
+        )
     mk = cfg.collector.max_keyframes
     if mk is not None and mk < 1:
         raise ConfigError(f"collector.max_keyframes must be >= 1 or null, got {mk!r}")
@@ -362,6 +367,7 @@ def resolve(cfg: EvaluateConfig) -> dict[str, Any]:
         "max_keyframes_per_task": mk_tasks or None,
         "lockstep": bool(cfg.collector.lockstep),
         "branching": bool(cfg.collector.branching),
+        "episode_timeout_s": cfg.collector.episode_timeout_s,
         "cameras": cfg.cameras,
         # the deployment variation (None: the nominal env; a fingerprint input only when set)
         "variation": variation.to_dict() if variation is not None else None,
@@ -663,6 +669,7 @@ def _branching(run, todo, policy_for, record, bar) -> None:
         ),
         env_kwargs=env_kwargs,
         on_episode=on_episode,
+        episode_timeout=run.get("episode_timeout_s"),
     )
     bar.write(
         f"branching: {n} episodes in {time.perf_counter() - t0:.0f} s; keyframes shared with "

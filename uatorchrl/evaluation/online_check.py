@@ -255,6 +255,7 @@ def online_check(cfg) -> dict[str, Any]:
                 max_keyframes=cut,
                 env_kwargs=None if varied is None else {"variation": varied},
                 on_episode=on_episode,
+                episode_timeout=cfg.episode_timeout_s,
             )
     finally:
         log.close()

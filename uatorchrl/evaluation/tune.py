@@ -206,6 +206,7 @@ def tune(cfg) -> dict[str, Any]:
                 workers=int(cfg.workers),
                 max_keyframes=cuts,
                 on_episode=on_episode,
+                episode_timeout=cfg.episode_timeout_s,
             )
             rounds.append({"policy_episodes": n_eps, "wall_seconds": time.perf_counter() - t0})
     finally:
