@@ -44,7 +44,9 @@ def main() -> None:
     for task, t in doc["tasks"].items():
         for key, s in t["summary"].items():
             print(f"{task:>12} {key:<12} moves {s['moves']:>4} in {s['episodes']:>3} episodes: "
-                  f"up {s['up']:+.2f}, towards {s['towards']:+.2f}, side {s['side']:.2f} cm")  # fmt: skip
+                  f"up {s['up']:+.2f} (median {s['up_median']:+.2f}), towards {s['towards']:+.2f} "
+                  f"(median {s['towards_median']:+.2f}), side {s['side']:.2f} cm; >10 cm down "
+                  f"{s['down_10cm']:.2f}, up {s['up_10cm']:.2f}")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -5,7 +5,8 @@
 # of the test split runs. Every stage resumes: the recipes skip the episodes already in their
 # out folder, and a stage whose output exists is skipped. Commit after each stage: OUT
 # (outputs/ten_task) is tracked by git (.gitignore ignores the rest of outputs/), so a stage
-# stopped in one checkout resumes from the committed episodes in another.
+# stopped in one checkout resumes from the committed episodes in another. The stages update the
+# shipped calibrations and results on purpose, so their commands pass write_shipped=true.
 #
 # Usage: bash scripts/run_study.sh [stage ...]      (default: every stage, in this order)
 #   policy          copy the finished run's policy and snapshots to checkpoints/ten_task/
@@ -143,19 +144,19 @@ stage_calib_demos() {
 }
 
 stage_calibrate() {
-  [ -f "$CAL/temperatures.json" ] || run "$U" calibrate checkpoint="$CKPT" out="$CAL"
+  [ -f "$CAL/temperatures.json" ] || run "$U" calibrate write_shipped=true checkpoint="$CKPT" out="$CAL"
   [ -f "$CAL/per_head/temperatures.json" ] ||
-    run "$U" calibrate checkpoint="$CKPT" per_head=true out="$CAL/per_head"
+    run "$U" calibrate write_shipped=true checkpoint="$CKPT" per_head=true out="$CAL/per_head"
 }
 
 stage_sweep() {
-  [ -f "$CAL/selector.json" ] || run "$U" sweep checkpoint="$CKPT" "taus=[1.5,2,3,5]" \
+  [ -f "$CAL/selector.json" ] || run "$U" sweep write_shipped=true checkpoint="$CKPT" "taus=[1.5,2,3,5]" \
     "search_sizes=[10,20]" "betas=[0.3,0.5]" "region_thresholds=[0.05]" released=true \
     "temperature_modes=[shared,per_head]" out="$CAL/selector.json"
 }
 
 stage_online() {
-  run "$U" online-check checkpoint="$CKPT" selector_file="$CAL/selector.json" \
+  run "$U" online-check write_shipped=true checkpoint="$CKPT" selector_file="$CAL/selector.json" \
     temperatures="$CAL/temperatures.json" per_head_temperatures="$CAL/per_head/temperatures.json" \
     workers="$WORKERS" max_keyframes_per_task="$CUTS" out="$OUT/online_check"
 }
@@ -200,10 +201,10 @@ stage_quality() {
   for s in "${SNAPSHOTS[@]}"; do
     ckpt="$(dirname "$CKPT")/policy_step$s.pt"
     temps="$CAL/step$s/temperatures.json"
-    [ -f "$temps" ] || run "$U" calibrate checkpoint="$ckpt" out="$CAL/step$s"
+    [ -f "$temps" ] || run "$U" calibrate write_shipped=true checkpoint="$ckpt" out="$CAL/step$s"
     if [ -n "$per_head" ]; then
       temps="$CAL/step$s/per_head/temperatures.json"
-      [ -f "$temps" ] || run "$U" calibrate checkpoint="$ckpt" per_head=true out="$CAL/step$s/per_head"
+      [ -f "$temps" ] || run "$U" calibrate write_shipped=true checkpoint="$ckpt" per_head=true out="$CAL/step$s/per_head"
     fi
     run "$U" evaluate checkpoint="$ckpt" selector_file="$CAL/selector.json" temperatures="$temps" \
       "tasks=$(kept_tasks)" episodes=30 "strategies=[greedy,ua-calibrated]" "${POOL[@]}" \
@@ -214,7 +215,7 @@ stage_quality() {
 stage_report() {
   local quality=""
   for s in "${SNAPSHOTS[@]}"; do quality+="step$s@$s=$OUT/quality_step$s,"; done
-  run "$U" study \
+  run "$U" study write_shipped=true \
     "arms=[greedy=$OUT/study,ua-calibrated=$OUT/study,ua-uncalibrated=$OUT/study,released=$OUT/released:ua-calibrated]" \
     "secondary=[ua-uncalibrated vs greedy,released vs greedy,ua-calibrated vs ua-uncalibrated]" \
     secondary_seeds=100 \
@@ -294,15 +295,15 @@ stage_var_calib_demos() {
 
 stage_var_calibrate() {
   local c="$CAL/$VARIATION"
-  [ -f "$c/temperatures.json" ] || run "$U" calibrate checkpoint="$CKPT" demos="data/demos_$VARIATION" \
+  [ -f "$c/temperatures.json" ] || run "$U" calibrate write_shipped=true checkpoint="$CKPT" demos="data/demos_$VARIATION" \
     "tasks=$(var_tasks "$VARIATION")" compare_temperatures="$CAL/temperatures.json" out="$c"
-  [ -f "$c/per_head/temperatures.json" ] || run "$U" calibrate checkpoint="$CKPT" per_head=true \
+  [ -f "$c/per_head/temperatures.json" ] || run "$U" calibrate write_shipped=true checkpoint="$CKPT" per_head=true \
     demos="data/demos_$VARIATION" "tasks=$(var_tasks "$VARIATION")" out="$c/per_head"
 }
 
 stage_var_sweep() {
   local c="$CAL/$VARIATION"
-  [ -f "$c/selector.json" ] || run "$U" sweep checkpoint="$CKPT" demos="data/demos_$VARIATION" \
+  [ -f "$c/selector.json" ] || run "$U" sweep write_shipped=true checkpoint="$CKPT" demos="data/demos_$VARIATION" \
     "tasks=$(var_tasks "$VARIATION")" "taus=[1.5,2,3,5]" "search_sizes=[10,20]" "betas=[0.3,0.5]" \
     "region_thresholds=[0.05]" released=true "temperature_modes=[shared,per_head]" \
     out="$c/selector.json"
@@ -310,7 +311,7 @@ stage_var_sweep() {
 
 stage_var_online() {
   local c="$CAL/$VARIATION"
-  run "$U" online-check checkpoint="$CKPT" selector_file="$c/selector.json" \
+  run "$U" online-check write_shipped=true checkpoint="$CKPT" selector_file="$c/selector.json" \
     temperatures="$c/temperatures.json" per_head_temperatures="$c/per_head/temperatures.json" \
     "tasks=$(var_tasks "$VARIATION")" variation.preset="$VARIATION" workers="$WORKERS" \
     max_keyframes_per_task="$CUTS" include_released=true out="$VAR_OUT/$VARIATION/online_check"
@@ -350,7 +351,7 @@ stage_var_report() {
       fi
     done
   done
-  run "$U" study "arms=[$arms]" "secondary=[$secondary]" "gain_figures=[$figures]" \
+  run "$U" study write_shipped=true "arms=[$arms]" "secondary=[$secondary]" "gain_figures=[$figures]" \
     temperatures="$(CAL="$CAL/distractors" winner_temperatures)" \
     out="$RESULTS/distractors/study.json" "variations=[${specs%,}]" \
     "variation_comparisons=[ua-calibrated vs greedy,ua-uncalibrated vs greedy,ua-calibrated vs ua-uncalibrated]" \
@@ -362,7 +363,7 @@ TUNED_STUDY=$OUT/tuned_study
 TUNED_SEEDS=(seed_offset=150 split=test)
 
 stage_tune() {
-  run "$U" tune checkpoint="$CKPT" temperatures="$CAL/temperatures.json" "tasks=$(kept_tasks)" \
+  run "$U" tune write_shipped=true checkpoint="$CKPT" temperatures="$CAL/temperatures.json" "tasks=$(kept_tasks)" \
     seed_offset=2000 "looks=[20,40,60,80]" alpha=0.1 guard_alpha=0.05 \
     "max_keyframes_per_task=$CUTS" workers="$WORKERS" out="$TUNED"
 }
@@ -393,7 +394,7 @@ stage_tuned_global() {
 }
 
 stage_tuned_report() {
-  run "$U" study \
+  run "$U" study write_shipped=true \
     "arms=[greedy=$TUNED_STUDY:greedy,tuned=$TUNED_STUDY:ua-calibrated,tuned-uncalibrated=$TUNED_STUDY:ua-uncalibrated,global=$OUT/tuned_global:ua-calibrated]" \
     "primary=[tuned vs greedy]" "secondary=[tuned vs global,tuned vs tuned-uncalibrated]" \
     secondary_seeds=100 profile="$CAL/profile.json" out="$RESULTS/tuned_study.json"

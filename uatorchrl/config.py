@@ -315,6 +315,10 @@ class CalibrateConfig:
         "another temperatures.json (e.g. the nominal one) to report on these demos too", None
     )
     out: str | None = _help("null: <checkpoint dir>/calibration", None)
+    write_shipped: bool = _help(
+        "allow writing into the repository's shipped checkpoints/ and docs/ (off: an error)",
+        False,
+    )
     threads: int | None = _help("torch CPU threads", None)
 
 
@@ -354,6 +358,10 @@ class SweepConfig:
     )
     batch: int = _help("keyframes per forward pass", 8)
     out: str | None = _help("null: <checkpoint dir>/calibration/selector.json", None)
+    write_shipped: bool = _help(
+        "allow writing into the repository's shipped checkpoints/ and docs/ (off: an error)",
+        False,
+    )
     threads: int | None = _help("torch CPU threads", None)
 
 
@@ -453,6 +461,10 @@ class OnlineCheckConfig:
         factory=VariationConfig,
     )
     out: str = _help("where the episodes go (resumes what is there)", "outputs/online_check")
+    write_shipped: bool = _help(
+        "allow writing into the repository's shipped checkpoints/ and docs/ (off: an error)",
+        False,
+    )
     threads: int = _help("torch threads of the main process", 1)
 
 
@@ -499,6 +511,10 @@ class TuneConfig:
     )
     out: str = _help("where the episodes and tune.json go (resumes what is there)", "outputs/tune")
     profile: str | None = _help("the deployment profile written (null: <out>/profile.json)", None)
+    write_shipped: bool = _help(
+        "allow writing into the repository's shipped checkpoints/ and docs/ (off: an error)",
+        False,
+    )
     threads: int = _help("torch threads of the main process", 1)
 
 
@@ -547,7 +563,7 @@ class StudyConfig:
         'comparisons per variation, "a vs b" (strategies of its folder)',
         factory=lambda: ["ua-calibrated vs greedy", "ua-uncalibrated vs greedy"],
     )
-    variations_out: str = _help("where variations.json goes", "docs/results/variations.json")
+    variations_out: str = _help("where variations.json goes", "outputs/report/variations.json")
     quality: list[str] = _help(
         'policy snapshots "name@step=<evaluate folder>" (both strategies of quality_comparison '
         "in each; the final policy's study folder too): the gain against policy quality, on "
@@ -559,7 +575,7 @@ class StudyConfig:
         "ua-calibrated vs greedy",
     )
     quality_out: str = _help(
-        "where quality.json goes (gain_vs_quality.png beside it)", "docs/results/quality.json"
+        "where quality.json goes (gain_vs_quality.png beside it)", "outputs/report/quality.json"
     )
     profile: str | None = _help(
         "the deployment profile a tuned arm deployed (study.json's profiles: each task's "
@@ -568,7 +584,11 @@ class StudyConfig:
     )
     bootstrap: int = _help("paired-bootstrap resamples", 10000)
     seed: int = _help("bootstrap seed", 0)
-    out: str = _help("where study.json goes (the figure beside it)", "docs/results/study.json")
+    out: str = _help("where study.json goes (the figure beside it)", "outputs/report/study.json")
+    write_shipped: bool = _help(
+        "allow writing into the repository's shipped checkpoints/ and docs/ (off: an error)",
+        False,
+    )
 
 
 @dataclass

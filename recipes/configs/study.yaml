@@ -12,4 +12,4 @@ secondary:
   - ua-uncalibrated vs greedy
   - ua-calibrated vs ua-uncalibrated
 temperatures: checkpoints/calibration/temperatures.json
-out: docs/results/study.json
+out: outputs/report/study.json   # the shipped docs/results/ need write_shipped=true

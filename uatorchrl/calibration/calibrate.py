@@ -68,6 +68,7 @@ from uatorchrl.config import CalibrateConfig
 from uatorchrl.errors import ConfigError
 from uatorchrl.heads import HEADS
 from uatorchrl.modules.temperature import TemperatureScaler
+from uatorchrl.shipped import check_writable
 
 __all__ = ["calibrate"]
 
@@ -100,6 +101,7 @@ def calibrate(cfg: CalibrateConfig) -> dict[str, Any]:
     check_tasks(info["tasks"], tasks, cfg.checkpoint)
     other = _compared(cfg.compare_temperatures, tasks)
     out = Path(cfg.out) if cfg.out else Path(cfg.checkpoint).parent / "calibration"
+    check_writable(out / "temperatures.json", "out", cfg.write_shipped)
     out.mkdir(parents=True, exist_ok=True)
     scaler = TemperatureScaler(per_head=cfg.per_head)
     rows: list[dict[str, Any]] = []

@@ -51,6 +51,7 @@ from uatorchrl.config import SweepConfig
 from uatorchrl.errors import ConfigError
 from uatorchrl.heads import unflatten_translation_index
 from uatorchrl.modules.selector import select_voxel
+from uatorchrl.shipped import check_writable
 
 __all__ = ["candidates", "choose", "hits", "sweep"]
 
@@ -189,6 +190,10 @@ def sweep(cfg: SweepConfig) -> dict[str, Any]:
         torch.set_num_threads(cfg.threads)
     if cfg.folds < 2:
         raise ConfigError(f"folds must be >= 2, got {cfg.folds}: set folds=K")
+    out = (
+        Path(cfg.out) if cfg.out else Path(cfg.checkpoint).parent / "calibration" / "selector.json"
+    )
+    check_writable(out, "out", cfg.write_shipped)  # before the sweep, not after it
     modes = _modes(cfg)
     if not cfg.calibrated and _crossed(cfg):
         raise ConfigError(
@@ -285,9 +290,6 @@ def sweep(cfg: SweepConfig) -> dict[str, Any]:
         "headroom": headroom,
         "candidates": rows,
     }
-    out = (
-        Path(cfg.out) if cfg.out else Path(cfg.checkpoint).parent / "calibration" / "selector.json"
-    )
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=1))
     print(f"chosen {chosen} (hit rate {mean[best]:.3f}; greedy {mean[0]:.3f}) -> {out}")

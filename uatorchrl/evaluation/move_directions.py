@@ -110,7 +110,8 @@ def move_directions(
         ``{"strategy", "baseline", "tasks": {task: {"moves": [{"seed", "keyframe", "up",
         "towards", "side", "success", "outcome"}], "summary": {...}}}}``; ``summary`` per
         keyframe group (``"first"``: keyframe 0, ``"later"``) and outcome: the number of
-        moves and the mean ``up`` / ``towards`` / ``side`` and mean length.
+        moves, the mean ``up`` / ``towards`` / ``side``, the medians of ``up`` / ``towards``,
+        the mean length and the shares of moves more than 10 cm down (``down_10cm``) or up.
     """
     from uatorchrl.checkpoint import read_checkpoint
     from uatorchrl.envs.tasks import get_task
@@ -157,6 +158,11 @@ def move_directions(
                     "moves": len(sel),
                     "episodes": len({m["seed"] for m in sel}),
                     **{c: float(np.mean([m[c] for m in sel])) for c in ("up", "towards", "side")},
+                    **{f"{c}_median": float(np.median([m[c] for m in sel]))
+                       for c in ("up", "towards")},
+                    # the jumps to another mode: more than 10 cm down or up
+                    "down_10cm": float(np.mean([m["up"] < -10 for m in sel])),
+                    "up_10cm": float(np.mean([m["up"] > 10 for m in sel])),
                     "length": float(np.mean([math.sqrt(m["up"] ** 2 + m["towards"] ** 2
                                                        + m["side"] ** 2) for m in sel])),
                 }  # fmt: skip

@@ -44,6 +44,7 @@ import numpy as np
 
 from uatorchrl.errors import ConfigError
 from uatorchrl.evaluation.evaluate import SELECTOR_FILE_EXTRAS
+from uatorchrl.shipped import check_writable
 
 __all__ = [
     "candidate_settings",
@@ -190,6 +191,8 @@ def online_check(cfg) -> dict[str, Any]:
     sel_path = Path(cfg.selector_file)
     if not sel_path.is_file():
         raise ConfigError(f"selector file {sel_path} not found; run `uatorchrl sweep` first")
+    # the check writes its winner into the selector file: not a shipped one by default
+    check_writable(sel_path, "selector_file", cfg.write_shipped)
     selector = json.loads(sel_path.read_text())
     cands = {f"candidate{i + 1}": c for i, c in enumerate(top_candidates(selector, cfg.top))}
     if cfg.include_released and not any(_is_released(c) for c in cands.values()):

@@ -50,6 +50,7 @@ from uatorchrl.evaluation.store import (
     read_keyframes,
 )
 from uatorchrl.machine import machine_summary
+from uatorchrl.shipped import check_writable
 
 __all__ = [
     "compare_arms",
@@ -873,6 +874,12 @@ def study(cfg) -> dict[str, Any]:
     Raises:
         ConfigError: a bad arm or comparison, see :func:`study_document`.
     """
+    ws = getattr(cfg, "write_shipped", False)
+    check_writable(cfg.out, "out", ws)
+    if cfg.variations:
+        check_writable(cfg.variations_out, "variations_out", ws)
+    if cfg.quality:
+        check_writable(cfg.quality_out, "quality_out", ws)
     arms = {}
     for spec in cfg.arms:
         name, folder, strategy = parse_arm(spec)

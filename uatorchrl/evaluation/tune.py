@@ -36,6 +36,7 @@ from typing import Any
 from uatorchrl.calibration.sweep import RELEASED
 from uatorchrl.errors import ConfigError
 from uatorchrl.evaluation.elimination import GREEDY, EliminationRule, TaskRace
+from uatorchrl.shipped import check_writable
 
 __all__ = ["CANDIDATES", "candidate_policy_kwargs", "tune"]
 
@@ -132,6 +133,9 @@ def tune(cfg) -> dict[str, Any]:
 
     names = list(cfg.candidates)
     rule = _check(cfg, names)
+    profile_path = Path(cfg.profile) if cfg.profile else Path(cfg.out) / PROFILE_FILE
+    for key, path in (("out", Path(cfg.out) / TUNE_FILE), ("profile", profile_path)):
+        check_writable(path, key, cfg.write_shipped)
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
     actor, info = load_actor(cfg.checkpoint)
@@ -232,7 +236,6 @@ def tune(cfg) -> dict[str, Any]:
             for t, d in decisions.items()
         }
     )
-    profile_path = Path(cfg.profile) if cfg.profile else out / PROFILE_FILE
     profile.save(profile_path)
     episodes = sum(d["episodes"] for d in decisions.values())
     fixed = sum(d["fixed_design_episodes"] for d in decisions.values())
