@@ -1,6 +1,11 @@
 # Two entry points of a fresh Debian machine: `make test` and `make evaluate`.
 # Each creates .venv and installs the pinned packages it needs.
 PYTHON ?= python3
+# Where torch 2.13.0 comes from. Empty: pip's configured index (on the development machines a CPU
+# build lies on disk; on plain PyPI, Linux x86_64, torch==2.13.0 is the CUDA build, several GB
+# with its nvidia-* wheels). For a CPU-only install elsewhere:
+#   make test TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
+TORCH_INDEX_URL ?=
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
@@ -10,8 +15,8 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml scripts/setup_vulkan.sh
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	# CPU torch first, so that no dependency resolves a multi-GB CUDA build.
-	$(BIN)/pip install -q torch==2.13.0
+	# torch first, pinned, so that no dependency resolves another (a newer CUDA) build.
+	$(BIN)/pip install -q torch==2.13.0 $(if $(TORCH_INDEX_URL),--index-url $(TORCH_INDEX_URL))
 	$(BIN)/pip install -q -e ".[dev,ray]"
 	# ManiSkill renders through Vulkan: install CPU Vulkan (Mesa, bookworm-backports) if no device renders.
 	bash scripts/setup_vulkan.sh $(BIN)/python
