@@ -62,15 +62,16 @@ def test_a_worker_that_raises_is_quoted_with_its_own_exception():
 @pytest.mark.workers
 def test_an_episode_past_the_time_limit_stops_the_run_naming_it():
     policies = _policies()
-    t0 = time.perf_counter()
+    finished = []
     with pytest.raises(EvaluationError) as info:
         # building the env alone takes longer than 2 s: the worker counts as hung
-        run_branching({(TASK, "greedy"): [SEED]}, policies, workers=1, episode_timeout=2.0)
+        run_branching({(TASK, "greedy"): [SEED]}, policies, workers=1, episode_timeout=2.0,
+                      on_episode=lambda s, r: finished.append(r))  # fmt: skip
     msg = str(info.value)
     assert f"the episode of {TASK} seed {SEED} ran" in msg and "limit of 2 s" in msg, msg
     assert "collector.episode_timeout_s" in msg
     assert info.value.missing == [SEED]
-    assert time.perf_counter() - t0 < 30  # killed at the limit, not after the episode
+    assert finished == []  # stopped at the limit, before the episode could end
     with pytest.raises(ValueError, match="episode_timeout must be > 0"):
         run_branching({(TASK, "greedy"): [SEED]}, policies, episode_timeout=0)
 
