@@ -101,16 +101,20 @@ class LockstepPolicy(TensorDictModuleBase):
         )
         if lead not in policies:
             raise ValueError(f"lead {lead!r} is not one of the strategies {list(policies)}")
-        actors = {id(p.module[1]) for p in policies.values()}
-        if len(actors) != 1:
+        # the leading stages every strategy shares (make_policy: voxelizer + our actor, or a
+        # policy module of your own alone)
+        n = {getattr(p, "shared_stages", 2) for p in policies.values()}
+        actors = {id(p.module[k - 1]) for p in policies.values() for k in n}
+        if len(actors) != 1 or len(n) != 1:
             raise ValueError("every policy of a LockstepPolicy must wrap the same actor")
+        (n,) = n
         self.lead = lead
         self.strategies = list(policies)
         base = policies[lead]
-        self.shared = TensorDictSequential(*base.module[:2])
+        self.shared = TensorDictSequential(*base.module[:n])
         # a list in strategy order: names are free text ("restricted-1.5"), module keys are not
         self.stages = torch.nn.ModuleList(
-            [TensorDictSequential(*p.module[2:]) for p in policies.values()]
+            [TensorDictSequential(*p.module[n:]) for p in policies.values()]
         )
         self.in_keys = list(self.shared.in_keys)
         self.out_keys = list(base.out_keys) + [LOCKSTEP_KEY]

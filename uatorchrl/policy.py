@@ -17,6 +17,16 @@ The policy reads the env's observation keys (point cloud, proprio, scene bounds,
 task) and writes ``"action"`` (and the intermediate keys: ``"voxel_grid"``, ``("logits", h)``,
 ``("scaled_logits", h)``, ``("action_index", h)``, ``"neighbourhood_score"``, ``("signals", ...)``).
 Every stage is deterministic.
+
+**Your own policy.** ``make_policy`` takes any TensorDict module in place of our
+:class:`~uatorchrl.modules.actor.VoxelActor` if it honours :data:`POLICY_CONTRACT`: it reads the
+keyframe env's observation (whatever keys it needs, e.g. ``("observation", "point_cloud",
+"xyz")``) and writes float logits ``("logits", "translation")`` ``[*B, V, V, V]`` over the
+observation's ``("observation", "scene_bounds")`` box cut into ``V`` voxels per axis (dims x, y,
+z), ``("logits", "rotation")`` ``[*B, 3, R]`` (``R`` bins of ``360 / R`` degrees per euler axis),
+``("logits", "gripper")`` ``[*B, 2]`` and ``("logits", "collision")`` ``[*B, 2]``; ``V`` and ``R``
+come from ``voxels=`` / ``rotation_bins=`` or the module's attributes of those names. No voxelizer
+is prepended: the module makes its own grid.
 """
 
 from __future__ import annotations
@@ -24,7 +34,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any, Literal
 
-from tensordict.nn import TensorDictSequential
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 
 from uatorchrl.modules.actor import VoxelActor
 from uatorchrl.modules.decoder import KeyframeActionDecoder
@@ -49,6 +59,7 @@ from uatorchrl.strategies import (
 __all__ = [
     "ABSTAIN",
     "BASE_STRATEGIES",
+    "POLICY_CONTRACT",
     "STRATEGIES",
     "Strategy",
     "base_strategy",
@@ -56,9 +67,45 @@ __all__ = [
     "make_policy",
 ]
 
+POLICY_CONTRACT: tuple[tuple[str, str], ...] = (
+    ("logits", "translation"),
+    ("logits", "rotation"),
+    ("logits", "gripper"),
+    ("logits", "collision"),
+)
+"""The keys a policy module must write for the scaler, the selector and the decoder (see the
+module docstring for their shapes)."""
+
+
+def _policy_stages(actor, voxels: int | None, rotation_bins: int | None):
+    """``(leading modules, V, R)`` of our actor (voxelizer + actor) or of a foreign module."""
+    if isinstance(actor, VoxelActor):
+        cfg = actor.config
+        return [Voxelizer(voxels=cfg.voxels), actor], cfg.voxels, cfg.rotation_bins
+    if not isinstance(actor, TensorDictModuleBase):
+        raise TypeError(
+            f"make_policy needs a VoxelActor or a TensorDict module writing {list(POLICY_CONTRACT)}"
+            f", got {type(actor).__name__}: wrap your model in tensordict.nn.TensorDictModule"
+        )
+    written = {k if isinstance(k, tuple) else (k,) for k in actor.out_keys}
+    missing = [k for k in POLICY_CONTRACT if k not in written]
+    if missing:
+        raise ValueError(
+            f"the policy module writes {sorted(map(str, written))}, not {missing}: a policy "
+            "module must write the four heads' logits (uatorchrl.policy.POLICY_CONTRACT)"
+        )
+    v = voxels if voxels is not None else getattr(actor, "voxels", None)
+    r = rotation_bins if rotation_bins is not None else getattr(actor, "rotation_bins", None)
+    if not (isinstance(v, int) and v > 0 and isinstance(r, int) and r > 0):
+        raise ValueError(
+            f"a policy module of your own needs its grid size and rotation bins: pass "
+            f"voxels=<V> and rotation_bins=<R> (or set them as its attributes), got {v!r}, {r!r}"
+        )
+    return [actor], v, r
+
 
 def make_policy(
-    actor: VoxelActor,
+    actor: VoxelActor | TensorDictModuleBase,
     strategy: Strategy = "ua-calibrated",
     *,
     scaler: TemperatureScaler | None = None,
@@ -71,12 +118,16 @@ def make_policy(
     help_rule: Literal["first", "max"] = "max",
     per_task: Mapping[str, Mapping[str, Any]] | None = None,
     missing_task: Literal["error", "greedy"] = "error",
+    voxels: int | None = None,
+    rotation_bins: int | None = None,
     **selector_kwargs,
 ) -> TensorDictSequential:
     """Build the deployed policy for one strategy.
 
     Args:
-        actor: a (pre-trained) :class:`~uatorchrl.modules.actor.VoxelActor`; put in eval mode.
+        actor: a (pre-trained) :class:`~uatorchrl.modules.actor.VoxelActor`, or a TensorDict
+            module of your own that honours :data:`POLICY_CONTRACT` (module docstring); put in
+            eval mode.
         strategy: ``"greedy"``, ``"ua-uncalibrated"``, ``"ua-calibrated"``, or one of them with
             ``"+abstain"`` (then ``success_model`` and ``help_threshold`` are required).
         scaler: the fitted temperatures; required for ``"ua-calibrated"`` (it is made strict, so
@@ -103,6 +154,9 @@ def make_policy(
             ``selector_kwargs``; greedy ignores it.
         missing_task: what a task outside ``per_task`` gets: ``"error"`` (default) or
             ``"greedy"`` (with a warning).
+        voxels, rotation_bins: a policy module of your own: its grid size ``V`` and rotation
+            bins ``R`` (default: its attributes ``voxels`` / ``rotation_bins``); ignored for a
+            :class:`~uatorchrl.modules.actor.VoxelActor` (its config has them).
         **selector_kwargs: passed to :class:`~uatorchrl.modules.selector.UncertaintyAwareSelector`:
             Algorithm 2's ``search_size``, ``search_step``, ...; ``beta``; ``region_threshold``,
             ``connectivity``; ``tau_cm``, ``search_size_cm`` (the voxel size then comes from
@@ -111,7 +165,9 @@ def make_policy(
     Raises:
         ValueError: an unknown strategy, ``"ua-calibrated"`` without a scaler, an ``"+abstain"``
             strategy without a model or threshold (or a model on calibrated signals without a
-            scaler).
+            scaler), a policy module that does not write the contract's keys or lacks ``V`` /
+            ``R``.
+        TypeError: an ``actor`` that is not a TensorDict module.
 
     Examples:
         >>> from uatorchrl.modules.actor import VoxelActorConfig
@@ -137,9 +193,9 @@ def make_policy(
             )
         signals = True  # the predictor reads them
     strategy = base_strategy(strategy)
-    cfg = actor.config
+    modules, n_voxels, n_bins = _policy_stages(actor, voxels, rotation_bins)
     actor.eval()
-    modules = [Voxelizer(voxels=cfg.voxels), actor]
+    shared = len(modules)  # what every strategy of one actor computes alike (LockstepPolicy)
     logits_key = "logits"
     if strategy == "ua-calibrated":
         if scaler is None:
@@ -155,7 +211,7 @@ def make_policy(
     if per_task is not None and strategy != "greedy":
         modules.append(
             PerTaskSelector.from_table(
-                per_task, grid_size=cfg.voxels, logits_key=logits_key, missing=missing_task
+                per_task, grid_size=n_voxels, logits_key=logits_key, missing=missing_task
             )
         )
     else:
@@ -164,7 +220,7 @@ def make_policy(
                 method=method,
                 tau=tau,
                 distance=distance,
-                grid_size=cfg.voxels,
+                grid_size=n_voxels,
                 logits_key=logits_key,
                 **selector_kwargs,
             )
@@ -174,5 +230,7 @@ def make_policy(
     if abstain:
         modules.append(SuccessPredictor(success_model, keyframe_key="keyframe"))
         modules.append(HelpRequest(help_threshold, rule=help_rule))
-    modules.append(KeyframeActionDecoder(cfg.voxels, cfg.rotation_bins))
-    return TensorDictSequential(*modules)
+    modules.append(KeyframeActionDecoder(n_voxels, n_bins))
+    policy = TensorDictSequential(*modules)
+    policy.shared_stages = shared
+    return policy
