@@ -10,7 +10,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: test evaluate lint benchmark clean
+.PHONY: test evaluate lint benchmark docs clean
 
 $(STAMP): pyproject.toml scripts/setup_vulkan.sh
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -25,6 +25,11 @@ $(STAMP): pyproject.toml scripts/setup_vulkan.sh
 test: $(STAMP)
 	# two test processes (pytest-xdist), one file each at a time; tests/conftest.py orders the files
 	$(BIN)/python -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder tests --doctest-modules uatorchrl
+
+# The documentation site (docs/ and the docstrings, mkdocs-material + mkdocstrings) in strict
+# mode: a broken link or reference fails the build. -> outputs/site/index.html
+docs: $(STAMP)
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
