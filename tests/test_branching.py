@@ -442,3 +442,41 @@ def test_evaluate_records_branching_results_as_rows(tiny_checkpoint, tmp_path, m
                 tiny_checkpoint, tmp_path, "collector.max_keyframes_per_task={NoSuchTask-v1: 3}"
             )
         )
+
+
+class _ShiftAfterFirst(torch.nn.Module):
+    """Greedy's translation voxel at keyframe 0, one voxel further along x from keyframe 1 on."""
+
+    def forward(self, keyframe, translation):
+        late = keyframe.reshape(-1)[0] >= 1
+        return translation + torch.tensor([1, 0, 0]) * late
+
+
+@pytest.mark.sim
+@pytest.mark.workers
+def test_a_branch_after_the_first_keyframe_replays_the_shared_prefix(pickcube_env):
+    """A strategy that leaves greedy at keyframe 1: its branch resets the real env, replays
+    greedy's keyframe 0 and decides keyframe 1 itself; the episode equals the strategy alone."""
+    from tensordict.nn import TensorDictModule, TensorDictSequential
+
+    from uatorchrl.checkpoint import load_actor
+
+    torch.set_num_threads(1)
+    actor, _ = load_actor(ROOT / "checkpoints" / "policy.pt")
+    greedy = make_policy(actor, "greedy")
+    stages = list(make_policy(actor, "greedy").module)
+    shift = TensorDictModule(_ShiftAfterFirst(), in_keys=["keyframe", ("action_index", "translation")],
+                             out_keys=[("action_index", "translation")])  # fmt: skip
+    late = TensorDictSequential(*stages[:-1], shift, stages[-1])
+    late.shared_stages = 2
+    task, seeds, mk = "PickCube-v1", [2_000_000, 2_000_001], 3
+    got = run_branching({(task, s): seeds for s in ("greedy", "late")},
+                        {"greedy": greedy, "late": late}, workers=1, max_keyframes=mk)  # fmt: skip
+    alone = {r["seed"]: r for r in run_episodes(task, late, seeds, max_keyframes=mk)}
+    for res in got[task, "late"]:
+        res = dict(res)
+        assert res.pop("branch") == 1  # keyframe 0 shared (replayed), the rest its own
+        want = dict(alone[res["seed"]])
+        res.pop("elapsed_seconds"), want.pop("elapsed_seconds")
+        assert res == want, res["seed"]
+        assert res["keyframes"] >= 2 and res["changed"] == res["keyframes"] - 1
