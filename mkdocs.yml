@@ -9,6 +9,7 @@ theme:
 nav:
   - Home: index.md
   - User guide: user-guide.md
+  - Results in one page: results-summary.md
   - Results: results.md
   - Study plan: study-plan.md
   - Failure prediction: uncertainty.md
