@@ -1,9 +1,8 @@
-"""``scripts/distractor_split.py``: the seed splits by which episode touched a distractor,
+"""``uatorchrl/studies/distractor_split.py`` (``scripts/distractor_split.py`` drives it): the seed splits by which episode touched a distractor,
 against counts worked out by hand on a six-seed folder."""
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import pytest
@@ -16,16 +15,14 @@ from uatorchrl.evaluation.store import (
     write_run_file,
 )
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "distractor_split.py"
 TASK = "PushCube-v1"
 SEEDS = list(range(2_000_000, 2_000_006))
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("distractor_split", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    from uatorchrl.studies import distractor_split
+
+    return distractor_split
 
 
 def _folder(path: Path, with_columns: bool = True) -> Path:

@@ -25,7 +25,6 @@ translation and the move are not compared (the score and the brute-force argmax 
 from __future__ import annotations
 
 import hashlib
-import importlib.util
 import json
 from pathlib import Path
 from typing import Any
@@ -57,11 +56,10 @@ NEAR_TIE = 1e-6
 
 
 def _script():
-    """The recording script as a module (its ``read_input`` reads the stored observations)."""
-    spec = importlib.util.spec_from_file_location("record_reference_outputs", REPO / SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    """The recorder (its ``read_input`` reads the stored observations); ``SCRIPT`` drives it."""
+    from uatorchrl.studies import reference_outputs
+
+    return reference_outputs
 
 
 def _sha256(path: Path) -> str:

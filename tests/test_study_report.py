@@ -380,14 +380,10 @@ def test_degradation_runs_of_greedy_alone_and_the_success_figure(folders, tmp_pa
     assert main(args) == 0
     assert json.loads(vout.read_text()) == doc
     assert (vout.parent / "success_vs_magnitude.png").stat().st_size > 10_000
-    # scripts/variation_tables.py: one row per entry, the paired degradation in the last column
-    import importlib.util  # noqa: PLC0415
-    from pathlib import Path  # noqa: PLC0415
+    # the variation tables (scripts/variation_tables.py): one row per entry, the paired
+    # degradation in the last column
+    from uatorchrl.studies import variation_tables as mod  # noqa: PLC0415
 
-    script = Path(__file__).resolve().parents[1] / "scripts" / "variation_tables.py"
-    spec = importlib.util.spec_from_file_location("variation_tables", script)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
     rows = [
         r for r in mod.variation_tables(doc).splitlines() if r.startswith("| depth_noise | 1 |")
     ]

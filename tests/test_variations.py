@@ -400,14 +400,9 @@ def test_bad_variation_fails_before_the_scene_is_built():
 
 
 def _experts_script():
-    import importlib.util  # noqa: PLC0415
-    from pathlib import Path  # noqa: PLC0415
+    from uatorchrl.studies import variation_experts  # noqa: PLC0415
 
-    path = Path(__file__).resolve().parents[1] / "scripts" / "variation_experts.py"
-    spec = importlib.util.spec_from_file_location("variation_experts", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return variation_experts
 
 
 def test_the_expert_table_resumes_from_its_json_and_labels_rows_as_the_study_script_reads_them(
