@@ -25,7 +25,7 @@ from pathlib import Path
 import uatorchrl
 from uatorchrl.cli import run
 from uatorchrl.envs.tasks import demo_cuts
-from uatorchrl.evaluation.store import read_episodes
+from uatorchrl.evaluation.store import log_files, read_episodes
 
 SAME = ("success", "keyframes", "planning_failures", "digest")
 ROOT = Path(__file__).resolve().parent.parent
@@ -75,7 +75,7 @@ def main() -> None:
         cwd=Path(uatorchrl.__file__).parent,
     ).stdout.strip()
     study = ROOT / "outputs/ten_task/study/episodes.jsonl"
-    if study.exists():
+    if log_files(study):
         old = {(r["task"], r["strategy"], r["seed"]): r for r in read_episodes(study.parent)}
         same = [
             all(old[r["task"], r["strategy"], r["seed"]][k] == r[k] for k in SAME)

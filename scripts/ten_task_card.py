@@ -17,12 +17,12 @@ from __future__ import annotations
 
 import argparse
 import collections
-import json
 import math
 import re
 from pathlib import Path
 
 from uatorchrl.evaluation.stats import wilson_interval
+from uatorchrl.evaluation.store import read_episodes
 
 STUDY = Path("outputs/ten_task/study/episodes.jsonl")
 SCREEN = Path("outputs/ten_task/screen/episodes.jsonl")
@@ -61,8 +61,7 @@ def shipped_successes(card: str) -> dict[str, int]:
 
 def _greedy(path: Path) -> dict[str, list[dict]]:
     out = collections.defaultdict(list)
-    for line in path.read_text().splitlines():
-        r = json.loads(line)
+    for r in read_episodes(path.parent):  # plain or compressed
         if r["strategy"] == "greedy":
             out[r["task"]].append(r)
     return out

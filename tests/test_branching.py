@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from _logs import raw_lines
 from tensordict import TensorDict
 
 from uatorchrl.evaluation.branching import BranchBook, BranchDivergenceError, run_branching
@@ -418,7 +419,7 @@ def test_evaluate_records_branching_results_as_rows(tiny_checkpoint, tmp_path, m
     assert limits == [1800.0]  # collector.episode_timeout_s's default reaches the pool
     assert len(pending) == 6 and strategies == ["greedy", "ua-uncalibrated", "ua-calibrated"]
     out = tmp_path / "ev"
-    rows = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
+    rows = [json.loads(x) for x in raw_lines(out / "episodes.jsonl")]
     run = resolve(cfg)
     assert len(rows) == 12 and all(
         r["fingerprint"] == fingerprint(run, r["strategy"]) for r in rows

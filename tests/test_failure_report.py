@@ -12,6 +12,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from _logs import raw_lines
 from scipy.stats import beta
 from sklearn.linear_model import LogisticRegression
 from sklearn.metrics import roc_auc_score
@@ -129,12 +130,12 @@ def _episode_table(folder, model_features, predict):
     run = json.loads((folder / "run.json").read_text())
     fp = run["fingerprints"][STRATEGY]
     success = {}
-    for line in (folder / EPISODES_FILE).read_text().splitlines():
+    for line in raw_lines(folder / EPISODES_FILE):
         r = json.loads(line)
         if r["strategy"] == STRATEGY and r["fingerprint"] == fp:
             success[(r["task"], r["seed"])] = r["success"]
     first, worst = {}, {}
-    for line in (folder / KEYFRAMES_FILE).read_text().splitlines():
+    for line in raw_lines(folder / KEYFRAMES_FILE):
         r = json.loads(line)
         key = (r["task"], r["seed"])
         if r["strategy"] != STRATEGY or r["fingerprint"] != fp:
@@ -192,11 +193,11 @@ def test_model_and_aurocs_match_sklearn(report, folders):
     calib = folders / "calib"
     fp = json.loads((calib / "run.json").read_text())["fingerprints"][STRATEGY]
     ok = {}
-    for line in (calib / EPISODES_FILE).read_text().splitlines():
+    for line in raw_lines(calib / EPISODES_FILE):
         r = json.loads(line)
         if r["strategy"] == STRATEGY and r["fingerprint"] == fp:
             ok[(r["task"], r["seed"])] = r["success"]
-    for line in (calib / KEYFRAMES_FILE).read_text().splitlines():
+    for line in raw_lines(calib / KEYFRAMES_FILE):
         r = json.loads(line)
         key = (r["task"], r["seed"])
         if r["strategy"] == STRATEGY and r["fingerprint"] == fp and key not in ltt:
@@ -223,7 +224,7 @@ def test_model_and_aurocs_match_sklearn(report, folders):
     fp_test = json.loads((test / "run.json").read_text())["fingerprints"][STRATEGY]
     failed_of = dict(zip(keys, failed))
     at: dict[int, list[tuple[float, bool]]] = {}
-    for line in (test / KEYFRAMES_FILE).read_text().splitlines():
+    for line in raw_lines(test / KEYFRAMES_FILE):
         r = json.loads(line)
         if r["strategy"] == STRATEGY and r["fingerprint"] == fp_test:
             risk = 1.0 - predict(np.array([[r[f] for f in feats]]))[0]
@@ -293,7 +294,7 @@ def test_task_prior_is_the_fit_episodes_success_rate(report, folders):
     fp = json.loads((calib / "run.json").read_text())["fingerprints"][STRATEGY]
     ltt = {tuple(e) for e in doc["ltt_episodes"]}
     ok: dict[str, list[bool]] = {}
-    for line in (calib / EPISODES_FILE).read_text().splitlines():
+    for line in raw_lines(calib / EPISODES_FILE):
         r = json.loads(line)
         if (
             r["strategy"] == STRATEGY
@@ -306,7 +307,7 @@ def test_task_prior_is_the_fit_episodes_success_rate(report, folders):
     test = folders / "test"
     fp = json.loads((test / "run.json").read_text())["fingerprints"][STRATEGY]
     failed, score = [], []
-    for line in (test / EPISODES_FILE).read_text().splitlines():
+    for line in raw_lines(test / EPISODES_FILE):
         r = json.loads(line)
         if r["strategy"] == STRATEGY and r["fingerprint"] == fp:
             failed.append(not r["success"])

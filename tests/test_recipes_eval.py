@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from _logs import raw_lines
 
 from uatorchrl.checkpoint import CheckpointError, export_policy, load_actor
 from uatorchrl.cli import run
@@ -118,7 +119,7 @@ def test_evaluate_smoke_resume_and_errors(tiny_checkpoint, tmp_path, capsys):
         f"out={out}",
     ]
     assert run("evaluate", common) == 0
-    rows = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
+    rows = [json.loads(x) for x in raw_lines(out / "episodes.jsonl")]
     assert len(rows) == 6
     assert {(r["strategy"], r["seed"]) for r in rows} == {
         (s, x)
@@ -149,7 +150,7 @@ def test_evaluate_smoke_resume_and_errors(tiny_checkpoint, tmp_path, capsys):
     # the same rows and keyframe logs
     lock_out = tmp_path / "ev_lockstep"
     assert run("evaluate", common + [f"out={lock_out}", "collector.lockstep=true"]) == 0
-    lock_rows = [json.loads(x) for x in (lock_out / "episodes.jsonl").read_text().splitlines()]
+    lock_rows = [json.loads(x) for x in raw_lines(lock_out / "episodes.jsonl")]
     same = ("strategy", "seed", "success", "keyframes", "planning_failures", "changed", "digest")
     key = lambda r: (r["strategy"], r["seed"])  # noqa: E731
     assert sorted(tuple(r[k] for k in same) for r in lock_rows) == sorted(
@@ -160,19 +161,20 @@ def test_evaluate_smoke_resume_and_errors(tiny_checkpoint, tmp_path, capsys):
     assert sorted(map(key, lock_rows)) == sorted(map(key, rows))
 
     # resume: a torn last line is dropped and only that episode runs again
-    text = (out / "episodes.jsonl").read_text().splitlines()
+    text = raw_lines(out / "episodes.jsonl")
+    (out / "episodes.jsonl.gz").unlink()  # as an older run left it: plain, its last line torn
     (out / "episodes.jsonl").write_text("\n".join(text[:-1]) + "\n" + text[-1][:10])
     capsys.readouterr()
     assert run("evaluate", common) == 0
     assert "5 of 6 episodes already" in capsys.readouterr().out
-    assert len((out / "episodes.jsonl").read_text().splitlines()) == 6
+    assert len(raw_lines(out / "episodes.jsonl")) == 6
     assert run("evaluate", common) == 0
     assert "6 of 6 episodes already" in capsys.readouterr().out
 
     # another tau: the greedy episodes are reused, the uncertainty-aware ones re-run
     assert run("evaluate", common + ["selector.tau=3"]) == 0
     assert "2 of 6 episodes already" in capsys.readouterr().out
-    assert len((out / "episodes.jsonl").read_text().splitlines()) == 10
+    assert len(raw_lines(out / "episodes.jsonl")) == 10
     res = json.loads((out / "results.json").read_text())
     assert res["per_task"][TASK]["ua-calibrated"]["episodes"] == 2  # only the tau = 3 rows count
 
@@ -189,7 +191,7 @@ def test_evaluate_smoke_resume_and_errors(tiny_checkpoint, tmp_path, capsys):
     assert "cannot read checkpoint" in capsys.readouterr().err
     assert run("evaluate", common + ["episods=3"]) == 2
     assert "unknown config key" in capsys.readouterr().err
-    assert len((out / "episodes.jsonl").read_text().splitlines()) == 10
+    assert len(raw_lines(out / "episodes.jsonl")) == 10
 
 
 @pytest.mark.sim
@@ -210,7 +212,7 @@ def test_evaluate_two_collector_workers(tiny_checkpoint, tmp_path):
         f"out={out}",
     ]
     assert run("evaluate", args) == 0
-    rows = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
+    rows = [json.loads(x) for x in raw_lines(out / "episodes.jsonl")]
     assert sorted(r["seed"] for r in rows) == [2_000_000, 2_000_001, 2_000_002]
     # video=1: the first seed is filmed (inside a collector worker) and linked from the report
     videos = sorted((out / "videos").rglob("*.mp4"))
@@ -324,26 +326,26 @@ def test_evaluate_under_a_variation(tiny_checkpoint, tmp_path, capsys, pickcube_
     assert run("evaluate", common + ["variation.preset=depth_noise"]) == 0
     config = json.loads((out / "run.json").read_text())["config"]
     assert config["variation"]["name"].startswith("depth_noise")
-    (varied,) = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
+    (varied,) = [json.loads(x) for x in raw_lines(out / "episodes.jsonl")]
     # the nominal env is another setting: its episode is not the varied one
     capsys.readouterr()
     assert run("evaluate", common) == 0
     assert "0 of 1 episodes already" in capsys.readouterr().out
-    rows = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
+    rows = [json.loads(x) for x in raw_lines(out / "episodes.jsonl")]
     assert len(rows) == 2 and rows[1]["fingerprint"] != varied["fingerprint"]
     assert rows[1]["digest"] != varied["digest"]  # the noise changed the cloud it saw
     assert run("evaluate", common + ["variation.preset=nosuch"]) == 2
     assert "unknown variation preset" in capsys.readouterr().err
     # with distractors the keyframe log says where the argmax and the chosen voxel lay
     assert run("evaluate", common + ["variation.preset=distractors"]) == 0
-    kf = json.loads((out / "keyframes.jsonl").read_text().splitlines()[-1])
+    kf = json.loads(raw_lines(out / "keyframes.jsonl")[-1])
     assert kf["argmax_on_distractor"] in (0.0, 1.0) and kf["chosen_on_distractor"] in (0.0, 1.0)
     assert kf["argmax_distractor_cm"] >= 0.0 and kf["argmax_task_cm"] >= 0.0
     summary = json.loads((out / "results.json").read_text())["distractors"][TASK]["greedy"]
     assert summary["keyframes"] == 1
     assert summary["argmax_on_distractor"] == kf["argmax_on_distractor"]
     # the one seed is lured exactly when that keyframe's argmax lay on a distractor
-    ep = json.loads((out / "episodes.jsonl").read_text().splitlines()[-1])
+    ep = json.loads(raw_lines(out / "episodes.jsonl")[-1])
     assert summary["lured_seeds"] == int(kf["argmax_on_distractor"])
     split = "success_lured" if kf["argmax_on_distractor"] else "success_not_lured"
     assert summary[split] == float(ep["success"])
@@ -386,7 +388,7 @@ def test_bad_selector_values_and_temperature_files_end_in_one_error_line(
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: "), err
     assert names in err[0]
-    assert not (tmp_path / "ev" / "episodes.jsonl").exists()
+    assert not raw_lines(tmp_path / "ev" / "episodes.jsonl")
 
 
 def _profile(path: Path, entries: dict) -> Path:
@@ -449,7 +451,7 @@ def test_evaluate_with_a_profile_plays_each_task_s_own_selector(tiny_checkpoint,
 
     def rows(out, *extra):
         assert run("evaluate", [*common, f"out={out}", *extra]) == 0
-        lines = (out / "episodes.jsonl").read_text().splitlines()
+        lines = raw_lines(out / "episodes.jsonl")
         return {(r["task"], r["strategy"]): r["digest"] for r in map(json.loads, lines)}
 
     tuned = rows(tmp_path / "tuned", f"profile={prof}", "strategies=[greedy,ua-calibrated]")

@@ -17,8 +17,10 @@ import time
 from pathlib import Path
 
 import pytest
+from _logs import raw_lines
 
 from uatorchrl.cli import run
+from uatorchrl.evaluation.store import log_lines
 
 pytestmark = [pytest.mark.sim, pytest.mark.workers]
 
@@ -37,7 +39,7 @@ KEYS = ("task", "strategy", "seed", "success", "truncated", "keyframes", "planni
 
 
 def _rows(out: Path) -> list[dict]:
-    rows = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines() if x]
+    rows = [json.loads(x) for x in raw_lines(out / "episodes.jsonl") if x]
     return sorted(({k: r[k] for k in KEYS} for r in rows), key=lambda r: r["seed"])
 
 
@@ -85,14 +87,14 @@ def test_killed_evaluation_resumes_to_the_uninterrupted_results(tmp_path):
     workers: set[int] = set()
     while time.monotonic() < deadline:
         workers |= _children(proc.pid)
-        if log.is_file() and log.read_text().count("\n") >= 1:
+        if log_lines(log):  # read while the run writes it (its gzip member still open)
             break
         assert proc.poll() is None, "the evaluation ended before it could be interrupted"
         time.sleep(0.2)
     else:
         pytest.fail("no episode finished within 10 minutes")
     workers |= _children(proc.pid)
-    done_before = log.read_text().count("\n")
+    done_before = len(log_lines(log))
     os.kill(proc.pid, signal.SIGKILL)  # the parent only, as a crash or the OOM killer would
     proc.wait()
     assert 1 <= done_before < 4

@@ -8,6 +8,7 @@ import json
 
 import numpy as np
 import pytest
+from _logs import raw_lines
 from _tiny_policy import TASKS, tiny_policy_files
 
 from uatorchrl.cli import main
@@ -94,7 +95,7 @@ def test_tune_runs_the_race_in_rounds_writes_the_profile_and_resumes(files, tmp_
                                         "PickCube-v1": {"method": "greedy"}}  # fmt: skip
     ev = profile.tasks["PushCube-v1"].evidence
     assert ev["calib_seeds"] == {"first": seeds[0], "count": 30} and ev["p_guard"] < 0.05
-    rows = [json.loads(x) for x in (tmp_path / "tune" / "episodes.jsonl").read_text().splitlines()]
+    rows = [json.loads(x) for x in raw_lines(tmp_path / "tune" / "episodes.jsonl")]
     assert rows[0]["voxels"] == [[[1, 2, 3], [1, 2, 4]]] and "keyframe_log" not in rows[0]
     assert len(rows) == doc["policy_episodes"]
     prov = json.loads((tmp_path / "tune" / "provenance.json").read_text())

@@ -81,6 +81,7 @@ from uatorchrl.evaluation.store import (
     OPTIONAL_FINGERPRINT_KEYS,
     RUN_FILE,
     current_rows,
+    log_files,
     read_episodes,
     read_keyframes,
 )
@@ -184,9 +185,14 @@ class Rollouts:
 
 
 def _sha256(path: Path) -> str | None:
-    if not path.is_file():
+    """SHA-256 of a file, or of a log's files in order (plain, then compressed: log_files)."""
+    files = [path] if path.is_file() and path.name == RUN_FILE else log_files(path)
+    if not files:
         return None
-    return hashlib.sha256(path.read_bytes()).hexdigest()
+    h = hashlib.sha256()
+    for f in files:
+        h.update(f.read_bytes())
+    return h.hexdigest()
 
 
 def load_rollouts(folder: str | os.PathLike, split: str, strategy: str) -> Rollouts:

@@ -1,6 +1,7 @@
 """The evaluation's results on disk: an append-only episode log, fingerprints, the run file.
 
-An evaluation writes every finished episode at once to ``<out>/episodes.jsonl``, one JSON line,
+An evaluation writes every finished episode at once to ``<out>/episodes.jsonl`` (gzip-compressed
+on disk as ``episodes.jsonl.gz``; an older run's plain file is read first), one JSON line,
 flushed and fsync'ed, tagged with a *fingerprint*: a hash of exactly the settings that episode
 depends on (:data:`FINGERPRINT_KEYS`). Started again, the evaluation reuses the rows whose
 fingerprint, task and seed match and runs only the rest; rows of other settings stay in the file,
@@ -45,10 +46,14 @@ __all__ = [
     "KEYFRAMES_FILE",
     "FINGERPRINT_KEYS",
     "RUN_FILE",
+    "GZ",
     "EpisodeLog",
+    "compress_log",
     "current_rows",
     "fingerprint",
     "keyframe_blocks",
+    "log_files",
+    "log_lines",
     "read_episodes",
     "read_keyframes",
     "sha256_file",
@@ -164,14 +169,64 @@ def current_rows(run: dict[str, Any], rows: list[dict[str, Any]]) -> list[dict[s
     return list(keep.values())
 
 
+GZ = ".gz"
+"""Logs are written gzip-compressed, as ``<name>.gz`` beside (after) any plain ``<name>``."""
+
+
+def log_files(path: str | os.PathLike) -> list[Path]:
+    """The files holding the log ``path`` names (``episodes.jsonl``): the plain file an older
+    run wrote, then the compressed one, those that exist, in the order their lines were written.
+
+    Examples:
+        >>> log_files("/nonexistent/episodes.jsonl")
+        []
+    """
+    path = Path(path)
+    return [p for p in (path, path.with_name(path.name + GZ)) if p.is_file()]
+
+
+def _gz_lines(path: Path) -> tuple[list[str], bool]:
+    """The complete lines of a gzip log and whether the file ends cleanly (a writer that was
+    killed leaves its last member unterminated: its complete lines still count)."""
+    import zlib
+
+    data, clean = bytearray(), True
+    with open(path, "rb") as f:
+        raw = f.read()
+    while raw:
+        d = zlib.decompressobj(wbits=31)  # one gzip member
+        try:
+            data += d.decompress(raw)
+        except zlib.error:
+            clean = False
+            break
+        if not d.eof:  # the member's end is missing: a writer that was killed
+            clean = False
+            break
+        raw = d.unused_data
+    text = data.decode("utf-8", errors="replace")
+    if not text.endswith("\n"):
+        clean = False
+    return text.splitlines(keepends=True), clean
+
+
+def log_lines(path: str | os.PathLike) -> list[str]:
+    """Every complete line of the log ``path`` names (plain and compressed, in order); a torn
+    last line is dropped."""
+    out: list[str] = []
+    for p in log_files(path):
+        lines = _gz_lines(p)[0] if p.name.endswith(GZ) else p.read_text().splitlines(True)
+        out.extend(line for line in lines if line.endswith("\n"))
+    return out
+
+
 def _read_jsonl(path: Path) -> list[dict[str, Any]]:
     rows = []
-    if path.is_file():
-        for line in path.read_text().splitlines():
-            try:
-                rows.append(json.loads(line))
-            except json.JSONDecodeError:
-                continue  # an interrupted write; that episode runs again
+    for line in log_lines(path):
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue  # an interrupted write; that episode runs again
     return rows
 
 
@@ -229,19 +284,33 @@ def read_keyframes(
 
 
 class EpisodeLog:
-    """Append-only JSON-lines log of finished episodes, flushed and fsync'ed per line.
+    """Append-only JSON-lines log of finished episodes, gzip-compressed, flushed and fsync'ed
+    per block.
+
+    ``EpisodeLog(out / "episodes.jsonl")`` appends to ``episodes.jsonl.gz`` (readers take an
+    older run's plain ``episodes.jsonl`` first, then it: :func:`log_lines`). Every block ends in
+    a zlib sync flush, so what was written is readable even if the process is then killed; a
+    file whose last member such a kill left unterminated (or a torn last line) is rewritten with
+    its complete lines before anything is appended.
 
     Args:
-        path: the log file; a torn last line (an interrupted write) is dropped on open.
+        path: the log's name (without ``.gz``).
     """
 
     def __init__(self, path: Path) -> None:
+        import gzip
+
         self.path = Path(path)
-        if self.path.is_file():
-            text = self.path.read_text()
-            if text and not text.endswith("\n"):
-                self.path.write_text(text[: text.rfind("\n") + 1])
-        self._f = open(self.path, "a")
+        self.file = self.path.with_name(self.path.name + GZ)
+        if self.file.is_file():
+            lines, clean = _gz_lines(self.file)
+            if not clean:
+                tmp = self.file.with_name(self.file.name + ".tmp")
+                with gzip.open(tmp, "wb") as f:
+                    f.write("".join(line for line in lines if line.endswith("\n")).encode())
+                os.replace(tmp, self.file)
+        self._raw = open(self.file, "ab")
+        self._f = gzip.GzipFile(fileobj=self._raw, mode="ab")
 
     def write(self, row: dict[str, Any]) -> None:
         """Append one row and make it durable before returning."""
@@ -251,10 +320,41 @@ class EpisodeLog:
         """Append rows (one block, one ``fsync``) and make them durable before returning."""
         if not rows:
             return
-        self._f.write("".join(json.dumps(r) + "\n" for r in rows))
-        self._f.flush()
-        os.fsync(self._f.fileno())
+        self._f.write("".join(json.dumps(r) + "\n" for r in rows).encode())
+        self._f.flush()  # a zlib sync flush: the block is decodable on disk from here on
+        self._raw.flush()
+        os.fsync(self._raw.fileno())
 
     def close(self) -> None:
-        """Close the file."""
+        """End the gzip member and close the file."""
         self._f.close()
+        self._raw.close()
+
+
+def compress_log(path: str | os.PathLike) -> tuple[int, int]:
+    """Rewrite the log ``path`` names as one gzip file (its plain and compressed lines, in
+    order) and delete the plain one; returns ``(bytes before, bytes after)``. Not while a
+    run writes to it.
+
+    Examples:
+        >>> import tempfile
+        >>> p = Path(tempfile.mkdtemp()) / "episodes.jsonl"
+        >>> _ = p.write_text('{"seed": 1}\\n' * 1000)
+        >>> before, after = compress_log(p)
+        >>> before, after < before // 20, log_files(p) == [p.with_name("episodes.jsonl.gz")]
+        (12000, True, True)
+    """
+    import gzip
+
+    path = Path(path)
+    files = log_files(path)
+    before = sum(p.stat().st_size for p in files)
+    lines = log_lines(path)
+    target = path.with_name(path.name + GZ)
+    tmp = target.with_name(target.name + ".tmp")
+    with gzip.open(tmp, "wb", compresslevel=9) as f:
+        f.write("".join(lines).encode())
+    os.replace(tmp, target)
+    if path.is_file():
+        path.unlink()
+    return before, target.stat().st_size

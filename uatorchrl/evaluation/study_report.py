@@ -46,6 +46,7 @@ from uatorchrl.evaluation.store import (
     RUN_FILE,
     current_rows,
     keyframe_blocks,
+    log_files,
     read_episodes,
     read_keyframes,
 )
@@ -908,7 +909,7 @@ def study(cfg) -> dict[str, Any]:
             # "<base>@<condition>" where there is one: its seeds' scenes are that run's
             at = name.partition("@")[2]
             b = f"{base}@{at}" if at and f"{base}@{at}" in arms else base
-            if name == b or not (Path(folder) / KEYFRAMES_FILE).exists():
+            if name == b or not log_files(Path(folder) / KEYFRAMES_FILE):
                 continue
             if b not in baselines:
                 baselines[b] = load_arm(*arms[b])[0]
