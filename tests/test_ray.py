@@ -198,3 +198,75 @@ def test_missing_ray_and_unknown_backend(monkeypatch):
     for kw in ({"backend": "ray"}, {"collector_kwargs": {"backend": "ray"}}):  # old configs
         with pytest.raises(EvaluationError, match=r'pip install -e "\.\[ray\]"'):
             run_episodes(TASK, SeedScriptedPolicy(), [1], **kw)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.sim
+@pytest.mark.workers
+def test_the_user_guide_s_cluster_recipe_with_token_authentication(tmp_path):
+    """`ray start --head` (token authentication on, as Ray 2.60 starts it), then `uatorchrl
+    evaluate collector.backend=ray collector.ray_address=...` with RAY_AUTH_MODE=token: the
+    episode equals the local one; without RAY_AUTH_MODE the error names the fix."""
+    import json
+    import subprocess
+
+    import psutil
+
+    bin_ = os.path.dirname(sys.executable)
+    port = _free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_")}
+    env["HOME"] = str(tmp_path)  # the head's token lands in tmp_path/.ray/auth_token
+    before = {p.pid for p in psutil.process_iter()}
+    args = ["checkpoint=checkpoints/policy.pt", "tasks=[PickCube-v1]", "episodes=1",
+            "strategies=[greedy]", "collector.max_keyframes=1", "progress=false"]  # fmt: skip
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    token_env = {**env, "RAY_AUTH_MODE": "token"}
+    try:
+        # the recipe's head: a token, then the head with token authentication
+        gen = subprocess.run([os.path.join(bin_, "ray"), "get-auth-token", "--generate"],
+                             env=token_env, capture_output=True, text=True, timeout=120)  # fmt: skip
+        assert gen.returncode == 0 and (tmp_path / ".ray" / "auth_token").is_file(), gen.stderr
+        head = subprocess.run(
+            [os.path.join(bin_, "ray"), "start", "--head", f"--port={port}", "--num-cpus=1",
+             "--include-dashboard=false", "--disable-usage-stats"],
+            env=token_env, capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+        assert head.returncode == 0, head.stderr[-2000:]
+        uat = os.path.join(bin_, "uatorchrl")
+        remote = ["collector.backend=ray", f"collector.ray_address=127.0.0.1:{port}"]
+        res = subprocess.run(
+            [uat, "evaluate", *args, *remote, f"out={tmp_path / 'ray'}"],
+            env=token_env, cwd=root, capture_output=True, text=True, timeout=600,
+        )  # fmt: skip
+        assert res.returncode == 0, res.stderr[-3000:]
+        refused = subprocess.run(
+            [uat, "evaluate", *args, *remote, f"out={tmp_path / 'refused'}"],
+            env=env, cwd=root, capture_output=True, text=True, timeout=300,
+        )  # fmt: skip
+        err = refused.stderr.strip().splitlines()
+        assert refused.returncode == 2 and "export RAY_AUTH_MODE=token" in err[-1], err[-3:]
+    finally:  # the head, by the process ids it started (not every Ray process of the machine)
+        for p in psutil.process_iter():
+            if p.pid not in before:
+                try:
+                    if "ray" in " ".join(p.cmdline()):
+                        p.kill()
+                except psutil.Error:
+                    pass
+    local = subprocess.run(
+        [os.path.join(bin_, "uatorchrl"), "evaluate", *args, f"out={tmp_path / 'local'}"],
+        env=env, cwd=root, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert local.returncode == 0, local.stderr[-2000:]
+    from uatorchrl.evaluation.store import read_episodes
+
+    ray_rows, local_rows = read_episodes(tmp_path / "ray"), read_episodes(tmp_path / "local")
+    assert [r["digest"] for r in ray_rows] == [r["digest"] for r in local_rows] and ray_rows
+    assert json.dumps(ray_rows[0]["success"]) == json.dumps(local_rows[0]["success"])

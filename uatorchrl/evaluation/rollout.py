@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import os
 import re
 import time
 import warnings
@@ -288,12 +289,22 @@ def _connect_ray(
         ray.init(**kwargs)
     except Exception as err:  # ConnectionError, ValueError, RuntimeError, ...: ray's choice
         where = f"the Ray cluster at {address!r}" if address else "a local Ray instance"
+        # Ray >= 2.59 starts `ray start --head` clusters with token authentication, and a
+        # driver that connects by address without RAY_AUTH_MODE=token is refused (the reason
+        # only reaches the log: "Authentication token is missing or incorrect")
+        auth = (
+            ""
+            if address is None or os.environ.get("RAY_AUTH_MODE") == "token"
+            else "; if the cluster uses token authentication (Ray 2.59+ turns it on for `ray "
+            "start --head`), export RAY_AUTH_MODE=token here and on every node, with the "
+            "cluster's token in ~/.ray/auth_token or RAY_AUTH_TOKEN (`ray get-auth-token`)"
+        )
         raise _missing_error(
             task,
             set(seeds),
             f"cannot connect to {where} ({type(err).__name__}: {err}); start the head with "
             "`ray start --head --port=6379` and pass ray_address='<head-ip>:6379', or "
-            "ray_address=None for a local instance",
+            f"ray_address=None for a local instance{auth}",
         ) from err
 
 
