@@ -228,14 +228,20 @@ def test_the_user_guide_s_cluster_recipe_with_token_authentication(tmp_path):
             "strategies=[greedy]", "collector.max_keyframes=1", "progress=false"]  # fmt: skip
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     token_env = {**env, "RAY_AUTH_MODE": "token"}
+    import shutil
+    import tempfile
+
+    ray_tmp = tempfile.mkdtemp(prefix="r", dir="/tmp")  # short: Ray's socket paths must fit
     try:
         # the recipe's head: a token, then the head with token authentication
         gen = subprocess.run([os.path.join(bin_, "ray"), "get-auth-token", "--generate"],
                              env=token_env, capture_output=True, text=True, timeout=120)  # fmt: skip
         assert gen.returncode == 0 and (tmp_path / ".ray" / "auth_token").is_file(), gen.stderr
+        # its own temp dir: the machine's default one would name this head as "the current
+        # cluster" for every later ray.init() (it is gone by then)
         head = subprocess.run(
             [os.path.join(bin_, "ray"), "start", "--head", f"--port={port}", "--num-cpus=1",
-             "--include-dashboard=false", "--disable-usage-stats"],
+             "--include-dashboard=false", "--disable-usage-stats", f"--temp-dir={ray_tmp}"],
             env=token_env, capture_output=True, text=True, timeout=120,
         )  # fmt: skip
         assert head.returncode == 0, head.stderr[-2000:]
@@ -260,6 +266,10 @@ def test_the_user_guide_s_cluster_recipe_with_token_authentication(tmp_path):
                         p.kill()
                 except psutil.Error:
                     pass
+        shutil.rmtree(ray_tmp, ignore_errors=True)
+        current = "/tmp/ray/ray_current_cluster"
+        if os.path.isfile(current) and str(port) in open(current).read():
+            os.remove(current)  # in case Ray wrote it there anyway
     local = subprocess.run(
         [os.path.join(bin_, "uatorchrl"), "evaluate", *args, f"out={tmp_path / 'local'}"],
         env=env, cwd=root, capture_output=True, text=True, timeout=600,
