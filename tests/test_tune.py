@@ -152,3 +152,22 @@ def test_every_candidate_builds_a_selector():
     assert np.unique([json.dumps(c, sort_keys=True) for c in CANDIDATES.values()]).size == len(
         CANDIDATES
     )
+
+
+def test_a_run_stopped_midway_keeps_the_record_of_its_rounds(files, tmp_path, monkeypatch):
+    calls = []
+    fake = _fake_branching(calls)
+
+    def stops_in_round_two(pending, policies, **kw):
+        if calls:
+            raise KeyboardInterrupt  # the session ends
+        fake(pending, policies, **kw)
+
+    monkeypatch.setattr(branching, "run_branching", stops_in_round_two)
+    with pytest.raises(KeyboardInterrupt):
+        tune(_cfg(files, tmp_path))
+    prov = json.loads((tmp_path / "tune" / "provenance.json").read_text())
+    (session,) = prov["sessions"]
+    assert session["finished"] is None and len(session["rounds"]) == 1
+    assert session["rounds"][0]["policy_episodes"] == sum(map(len, calls[0].values()))
+    assert not (tmp_path / "tune" / "tune.json").exists()  # nothing decided yet

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import platform
 import time
 from collections.abc import Mapping
@@ -177,7 +178,21 @@ def tune(cfg) -> dict[str, Any]:
     races = {t: TaskRace([GREEDY, *names], rule) for t in tasks}
     log = EpisodeLog(out / EPISODES_FILE)
     rounds: list[dict[str, Any]] = []
-    started = datetime.now(timezone.utc)
+    prov_path = out / "provenance.json"
+    prov = json.loads(prov_path.read_text()) if prov_path.is_file() else {"sessions": []}
+    session = {
+        "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "finished": None,
+        "machine": f"{platform.node()} {platform.machine()} {platform.processor()}".strip(),
+        "workers": int(cfg.workers),
+        "rounds": rounds,
+    }
+    prov["sessions"].append(session)
+
+    def write_provenance() -> None:  # after every round: a run stopped midway keeps its record
+        tmp = prov_path.with_name(prov_path.name + ".tmp")
+        tmp.write_text(json.dumps(prov, indent=1) + "\n")
+        os.replace(tmp, prov_path)
 
     def on_episode(name: str, res: dict[str, Any]) -> None:
         row = {"candidate": name, "fingerprint": prints[res["task"], name], **_compact(res)}
@@ -213,6 +228,7 @@ def tune(cfg) -> dict[str, Any]:
                 episode_timeout=cfg.episode_timeout_s,
             )
             rounds.append({"policy_episodes": n_eps, "wall_seconds": time.perf_counter() - t0})
+            write_provenance()
     finally:
         log.close()
     decisions = {t: race.decision() for t, race in races.items()}
@@ -253,17 +269,7 @@ def tune(cfg) -> dict[str, Any]:
         "profile": str(profile_path),
     }
     (out / TUNE_FILE).write_text(json.dumps(doc, indent=1) + "\n")
-    prov_path = out / "provenance.json"
-    prov = json.loads(prov_path.read_text()) if prov_path.is_file() else {"sessions": []}
-    prov["sessions"].append(
-        {
-            "started": started.isoformat(timespec="seconds"),
-            "finished": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-            "machine": f"{platform.node()} {platform.machine()} {platform.processor()}".strip(),
-            "workers": int(cfg.workers),
-            "rounds": rounds,
-        }
-    )
-    prov_path.write_text(json.dumps(prov, indent=1) + "\n")
+    session["finished"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
+    write_provenance()
     print(f"tune: {episodes} policy-episodes (a fixed design: {fixed}); profile -> {profile_path}")
     return doc
