@@ -311,7 +311,7 @@ def test_branching_equals_each_strategy_alone_on_the_shipped_checkpoint(pickcube
             res = dict(res)
             branched += res.pop("branch") < res["keyframes"]
             want = dict(alone[res["seed"]])
-            res.pop("elapsed_seconds"), want.pop("elapsed_seconds")
+            res.pop("elapsed_seconds"), want.pop("elapsed_seconds"), want.pop("worker_pid")
             assert res == want, (s, res["seed"])
     assert branched  # at least one strategy left another's episode
     # the abstaining episodes against ua-calibrated's keyframe log: it asks at the first keyframe
@@ -478,6 +478,6 @@ def test_a_branch_after_the_first_keyframe_replays_the_shared_prefix(pickcube_en
         res = dict(res)
         assert res.pop("branch") == 1  # keyframe 0 shared (replayed), the rest its own
         want = dict(alone[res["seed"]])
-        res.pop("elapsed_seconds"), want.pop("elapsed_seconds")
+        res.pop("elapsed_seconds"), want.pop("elapsed_seconds"), want.pop("worker_pid")
         assert res == want, res["seed"]
         assert res["keyframes"] >= 2 and res["changed"] == res["keyframes"] - 1

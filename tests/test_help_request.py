@@ -8,13 +8,16 @@ from __future__ import annotations
 import json
 import math
 
+import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
 
+from uatorchrl.calibration.selective import learn_then_test
 from uatorchrl.errors import ConfigError
 from uatorchrl.modules import SuccessModel, VoxelActor, VoxelActorConfig, save_success_model
 from uatorchrl.modules.help_request import HELP_KEY, HelpRequest
+from uatorchrl.modules.success_predictor import episode_risk
 from uatorchrl.policy import STRATEGIES, base_strategy, make_policy
 
 CFG = VoxelActorConfig(voxels=8, patch=4, feat_dim=8, n_latents=4, latent_dim=16, depth=1, heads=2)
@@ -335,3 +338,86 @@ def test_abstention_counts_by_hand(tmp_path):
     rows[-1]["success"] = not rows[-1]["success"]
     res = summarise(run, rows, tmp_path)
     assert res["abstention"]["ua-calibrated+abstain"]["per_task"]["B-v1"]["accepted_mismatch"] == 1
+
+
+def _keyframe_episodes(rng, n: int, lengths=(2, 3, 4, 5, 6)):
+    """``n`` synthetic episodes in the keyframe log's shape: per keyframe a risk ``u ~ U(0, 1)``,
+    and the episode fails with probability ``(max u) ** 3`` (a known failure process)."""
+    k = rng.choice(lengths, size=n)
+    groups = np.repeat(np.arange(n), k)
+    keyframe = np.concatenate([np.arange(x) for x in k])
+    risk = rng.uniform(size=groups.size)
+    worst = episode_risk(risk, groups, keyframe, how="max")
+    failed = rng.uniform(size=n) < worst**3
+    return risk, groups, keyframe, failed
+
+
+def _true_failure_rate(lam: float, lengths=(2, 3, 4, 5, 6)) -> float:
+    """The failure rate among the episodes whose max risk is <= lam, by hand: for K keyframes
+    max u has density K m^(K-1), so E[fail; max <= lam] = E[m^3; m <= lam] = K/(K+3) lam^(K+3)
+    and P(max <= lam) = lam^K (each length equally likely)."""
+    lam = min(max(lam, 0.0), 1.0)
+    num = sum(k / (k + 3) * lam ** (k + 3) for k in lengths)
+    den = sum(lam**k for k in lengths)
+    return num / den if den > 0 else 0.0
+
+
+def _accepted_by_the_module(threshold: float, rule: str, risk, groups, keyframe) -> np.ndarray:
+    """Runs :class:`HelpRequest` keyframe by keyframe as the env does (an episode ends at its first
+    request): which episodes play to their end without asking."""
+    module = HelpRequest(threshold, rule=rule)
+    asked = np.zeros(int(groups.max()) + 1, dtype=bool)
+    for k in range(int(keyframe.max()) + 1):
+        at = np.flatnonzero((keyframe == k) & ~asked[groups])
+        if not at.size:
+            continue
+        td = TensorDict(
+            {"risk": torch.as_tensor(risk[at]), "keyframe": torch.as_tensor(keyframe[at])[:, None]},
+            batch_size=[at.size],
+        )
+        asked[groups[at[module(td)[HELP_KEY].reshape(-1).numpy()]]] = True
+    return ~asked
+
+
+def test_max_rule_keeps_its_guarantee_on_synthetic_keyframe_logs():
+    # The studies' setting (selective_risk="max"): certify learn_then_test on the calib episodes'
+    # max risk, deploy HelpRequest(rule="max"). Over many draws the deployed failure rate among
+    # accepted episodes (by hand, for the known process) exceeds epsilon in at most ~delta of them.
+    # Deploying the max certificate with the first-keyframe rule (a mutation of the module that
+    # looks at keyframe 0 only) breaks it: the simulation sees violations when there are some.
+    eps, delta, draws, n = 0.2, 0.1, 200, 300
+    rng = np.random.default_rng(7)
+    violations = first_rule_violations = certified = 0
+    deployed = []
+    for _ in range(draws):
+        risk, groups, keyframe, failed = _keyframe_episodes(rng, n)
+        res = learn_then_test(
+            episode_risk(risk, groups, keyframe, how="max"), failed, epsilon=eps, delta=delta
+        )
+        certified += res.valid
+        violations += _true_failure_rate(res.threshold) > eps
+        if res.valid:  # deployed on fresh episodes, by the module, as the env runs it
+            test = _keyframe_episodes(rng, 4000)
+            first = _accepted_by_the_module(res.threshold, "first", *test[:3])
+            first_rule_violations += test[3][first].mean() > eps
+            accepted = _accepted_by_the_module(res.threshold, "max", *test[:3])
+            deployed.append((test[3][accepted].mean(), _true_failure_rate(res.threshold)))
+    tolerance = 3 * math.sqrt(delta * (1 - delta) / draws)
+    assert violations / draws <= delta + tolerance
+    assert certified / draws > 0.7  # not vacuous
+    assert first_rule_violations / certified > 0.9
+    # the hand formula is the deployed rate: mean over draws of 4,000-episode estimates
+    measured, by_hand = np.mean(deployed, axis=0)
+    assert abs(measured - by_hand) < 0.005
+
+
+def test_the_max_rule_module_accepts_exactly_the_episodes_below_the_threshold():
+    # The deployed module accepts what the certificate speaks of: episodes whose max risk (rule
+    # "max") or first risk (rule "first") is <= the threshold, for thresholds at and between risks.
+    rng = np.random.default_rng(8)
+    risk, groups, keyframe, _ = _keyframe_episodes(rng, 500)
+    for threshold in (0.3, float(np.sort(risk)[700]), 0.9):
+        for rule, how in (("max", "max"), ("first", "first")):
+            accepted = _accepted_by_the_module(threshold, rule, risk, groups, keyframe)
+            expected = episode_risk(risk, groups, keyframe, how=how) <= threshold
+            assert (accepted == expected).all()

@@ -77,11 +77,40 @@ def _digests(results):
 
 @pytest.fixture(scope="module")
 def cluster():
+    """The module's local two-CPU Ray instance, started the way a user's first evaluation starts
+    it: ``run_episodes(backend="ray", ray_address=None)`` calls ``ray.init`` itself (shipping the
+    package in the job's runtime_env). Yields that first call's results."""
     if ray.is_initialized():
         ray.shutdown()
-    ray.init(num_cpus=2, include_dashboard=False)
-    yield
+    first = run_episodes(
+        TASK, SeedScriptedPolicy(), [STAY], max_keyframes=1, backend="ray",
+        ray_init_kwargs={"num_cpus": 2, "include_dashboard": False},
+    )  # fmt: skip
+    yield first
     ray.shutdown()
+
+
+def _raylet_of(pid: int) -> int | None:
+    """The raylet (one per Ray node) that ``pid`` descends from."""
+    import psutil
+
+    for p in psutil.Process(pid).parents():
+        if "raylet" in p.name() or any("raylet" in a for a in p.cmdline()[:1]):
+            return p.pid
+    return None
+
+
+@pytest.mark.sim
+@pytest.mark.workers
+def test_run_episodes_starts_its_own_local_instance(cluster):
+    # the fixture's first run_episodes found Ray unconnected and connected it (ray_address=None):
+    # a local instance of the CPUs asked for, the package shipped, the seed played by an actor
+    assert ray.is_initialized() and ray.cluster_resources().get("CPU") == 2
+    shipped = ray.get_runtime_context().runtime_env.get("py_modules") or []
+    assert len(shipped) == 1 and str(shipped[0]).endswith(".zip"), shipped  # uatorchrl, by value
+    (res,) = cluster
+    assert res["seed"] == STAY and res["keyframes"] == 1
+    assert res["worker_pid"] != os.getpid() and _raylet_of(res["worker_pid"]) is not None
 
 
 @pytest.fixture(scope="module")
@@ -280,3 +309,74 @@ def test_the_user_guide_s_cluster_recipe_with_token_authentication(tmp_path):
     ray_rows, local_rows = read_episodes(tmp_path / "ray"), read_episodes(tmp_path / "local")
     assert [r["digest"] for r in ray_rows] == [r["digest"] for r in local_rows] and ray_rows
     assert json.dumps(ray_rows[0]["success"]) == json.dumps(local_rows[0]["success"])
+
+
+@pytest.mark.sim
+@pytest.mark.workers
+def test_two_nodes_each_play_seeds_and_a_lost_node_stops_the_run():
+    """A two-node cluster on one machine (``ray.cluster_utils.Cluster``, one CPU per node, a
+    head without CPUs): the first batch's two episodes come from two actors on the two nodes
+    (two worker PIDs, neither the driver's); the second node then goes down hard, which raises
+    an EvaluationError naming every seed without a result; a rerun of those seeds on a
+    replacement node completes them, nothing played twice. Runs last in this file: it takes the
+    module's local instance down."""
+    import time
+
+    import psutil
+    from ray.cluster_utils import Cluster
+
+    ray.shutdown()
+    seeds = [STAY + 100 * i for i in range(6)]
+    started = time.time()
+    # the head notices a lost node after 2 missed half-second health checks (default: ~30 s)
+    health = {"health_check_initial_delay_ms": 0, "health_check_period_ms": 500,
+              "health_check_failure_threshold": 2}  # fmt: skip
+    c = Cluster(
+        initialize_head=True,
+        head_node_args={"num_cpus": 0, "include_dashboard": False, "_system_config": health},
+    )
+    try:
+        nodes = [c.add_node(num_cpus=1) for _ in range(2)]
+        raylets = {n.all_processes["raylet"][0].process.pid for n in nodes}
+        seen, node_of = [], {}
+
+        def remove_a_node(r):  # once both actors have played an episode, a node goes down
+            seen.append(r)
+            node_of[r["worker_pid"]] = _raylet_of(r["worker_pid"])  # while it lives
+            if len(seen) == 2:
+                c.remove_node(nodes[1], allow_graceful=False)
+
+        with pytest.raises(EvaluationError, match="failed or was lost") as info:
+            run_episodes(TASK, SeedScriptedPolicy(), seeds, workers=2, max_keyframes=1,
+                         backend="ray", ray_address=c.address, on_episode=remove_a_node)  # fmt: skip
+        pids = {r["worker_pid"] for r in seen}
+        assert len(pids) == 2 and os.getpid() not in pids
+        assert {node_of[p] for p in pids} == raylets  # one actor on each node
+        missing = info.value.missing
+        assert info.value.task == TASK and missing
+        assert sorted(missing + [r["seed"] for r in seen]) == seeds  # what finished stands
+        assert f"[{', '.join(map(str, missing))}]" in str(info.value)
+
+        c.add_node(num_cpus=1)
+        c.wait_for_nodes()
+        rerun = run_episodes(TASK, SeedScriptedPolicy(), missing, workers=2, max_keyframes=1,
+                             backend="ray")  # fmt: skip
+        assert sorted(r["seed"] for r in seen + rerun) == seeds  # every seed once
+        for r in seen + rerun:  # the scripted policy's outcome, wherever it ran: stay put
+            assert (r["success"], r["keyframes"], r["truncated"]) == (False, 1, True)
+    finally:
+        ray.shutdown()
+        c.shutdown()
+        current = "/tmp/ray/ray_current_cluster"
+        if os.path.isfile(current) and os.path.getmtime(current) >= started:
+            os.remove(current)  # a later ray.init() must not look for this cluster
+    # no process of the cluster outlives it by more than a few seconds
+    deadline = time.time() + 15
+    while time.time() < deadline:
+        left = [p for p in psutil.process_iter(["cmdline"])
+                if any("raylet" in a or "gcs_server" in a for a in (p.info["cmdline"] or [])[:1])
+                and p.create_time() >= started]  # fmt: skip
+        if not left:
+            break
+        time.sleep(0.5)
+    assert not left, [p.pid for p in left]

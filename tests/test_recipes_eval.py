@@ -244,7 +244,7 @@ def test_selector_file_and_explicit_overrides(tiny_checkpoint, tmp_path):
     assert cfg["tasks"] == [TASK, "PickCube-v1"]  # the checkpoint's tasks by default
     cfg = resolved(base + ["selector.tau=4"])
     assert (cfg["tau"], cfg["distance"]) == (4.0, "squared")  # the command line wins
-    with pytest.raises(ConfigError, match="selector file"):
+    with pytest.raises(ConfigError, match="selector_file=.*no such file"):
         resolved(base[:1] + [f"selector_file={tmp_path / 'x'}"])
     with pytest.raises(ConfigError, match="not key=value"):
         load_config(EvaluateConfig, None, ["episodes"])

@@ -26,13 +26,13 @@ def read_format_file(path: str | os.PathLike, fmt: str, version: int, kind: str)
 
     Raises:
         FileNotFoundError: no such file.
-        ValueError: not JSON, another format, another version (each message names the file and
+        ValueError: not JSON (or not text), another format, another version (each message names the file and
             calls it a ``kind``).
     """
     path = Path(path)
     try:
         doc = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:  # text that is not JSON, or bytes
         raise ValueError(f"{path} is not a JSON {kind}: {err}") from None
     if not isinstance(doc, dict) or doc.get("format") != fmt:
         found = doc.get("format") if isinstance(doc, dict) else None

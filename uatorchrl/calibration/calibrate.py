@@ -67,6 +67,7 @@ from uatorchrl.checkpoint import check_tasks, load_actor
 from uatorchrl.config import CalibrateConfig
 from uatorchrl.errors import ConfigError
 from uatorchrl.heads import HEADS
+from uatorchrl.inputs import read_temperature_file
 from uatorchrl.modules.temperature import TemperatureScaler
 from uatorchrl.shipped import check_writable
 
@@ -236,7 +237,7 @@ def _compared(path: str | None, tasks: list[str]) -> TemperatureScaler | None:
         return None
     if not Path(path).is_file():
         raise ConfigError(f"compare_temperatures {path} not found; give a temperatures.json")
-    other = TemperatureScaler.load(path)
+    other = read_temperature_file(path, "compare_temperatures")
     missing = [t for t in tasks if t not in other.tasks]
     if missing:
         raise ConfigError(

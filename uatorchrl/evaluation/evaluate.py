@@ -47,6 +47,7 @@ from uatorchrl.evaluation.store import (
     sha256_file,
     write_run_file,
 )
+from uatorchrl.inputs import read_selector_file, read_temperature_file
 from uatorchrl.loggers import check_logger, make_logger
 
 __all__ = ["evaluate", "resolve"]
@@ -257,13 +258,7 @@ def resolve(cfg: EvaluateConfig) -> dict[str, Any]:
     temperature_mode = None  # what the selector file's winner was chosen with (shared/per_head)
     profile = _resolve_profile(cfg, tasks, explicit) if cfg.profile else None
     if cfg.selector_file and profile is None:
-        sel_path = Path(cfg.selector_file)
-        if not sel_path.is_file():
-            raise ConfigError(
-                f"selector file {sel_path} not found; run `uatorchrl sweep` or set "
-                "selector_file=null"
-            )
-        chosen = json.loads(sel_path.read_text()).get("chosen", {})
+        chosen = read_selector_file(cfg.selector_file)["chosen"]
         temperature_mode = chosen.get("temperature_mode")
         for file_key, key in _SELECTOR_FILE_KEYS.items():
             if (
@@ -295,13 +290,7 @@ def resolve(cfg: EvaluateConfig) -> dict[str, Any]:
                 f"temperature file {temps} not found (needed by ua-calibrated); run "
                 f"`uatorchrl calibrate checkpoint={ckpt_path}` or set temperatures=<file>"
             )
-        try:
-            scaler = TemperatureScaler.load(temps)
-        except (ValueError, KeyError, TypeError) as err:  # not JSON, no heads, bad values
-            raise ConfigError(
-                f"temperatures={temps}: {err.args[0] if err.args else err}; point it at a file "
-                f"`uatorchrl calibrate checkpoint={ckpt_path}` wrote"
-            ) from err
+        scaler = read_temperature_file(temps, fix=f"`uatorchrl calibrate checkpoint={ckpt_path}`")
         missing = [t for t in tasks if t not in scaler.tasks]
         if missing:
             raise ConfigError(

@@ -44,6 +44,7 @@ import numpy as np
 
 from uatorchrl.errors import ConfigError
 from uatorchrl.evaluation.evaluate import SELECTOR_FILE_EXTRAS
+from uatorchrl.inputs import read_selector_file, read_temperature_file
 from uatorchrl.shipped import check_writable
 
 __all__ = [
@@ -173,7 +174,6 @@ def online_check(cfg) -> dict[str, Any]:
     from uatorchrl.envs.tasks import check_keyframe_cuts, keyframe_cuts
     from uatorchrl.evaluation import branching
     from uatorchrl.evaluation.store import EPISODES_FILE, EpisodeLog, read_episodes, sha256_file
-    from uatorchrl.modules import TemperatureScaler
     from uatorchrl.policy import make_policy
 
     if cfg.split != "calib":
@@ -193,7 +193,7 @@ def online_check(cfg) -> dict[str, Any]:
         raise ConfigError(f"selector file {sel_path} not found; run `uatorchrl sweep` first")
     # the check writes its winner into the selector file: not a shipped one by default
     check_writable(sel_path, "selector_file", cfg.write_shipped)
-    selector = json.loads(sel_path.read_text())
+    selector = read_selector_file(sel_path)
     cands = {f"candidate{i + 1}": c for i, c in enumerate(top_candidates(selector, cfg.top))}
     if cfg.include_released and not any(_is_released(c) for c in cands.values()):
         # a fixed candidate, whatever its offline rank (the offline proxy can rank it wrongly)
@@ -216,7 +216,11 @@ def online_check(cfg) -> dict[str, Any]:
     tasks = list(cfg.tasks or info["tasks"])
     seeds = list(split_seeds("calib", cfg.seed_offset, cfg.seed_offset + cfg.episodes))
     ckpt_sha = sha256_file(cfg.checkpoint)
-    scalers = {m: TemperatureScaler.load(p) for m, p in temps.items() if p and Path(p).is_file()}
+    scalers = {
+        m: read_temperature_file(p, "temperatures" if m == "shared" else "per_head_temperatures")
+        for m, p in temps.items()
+        if p and Path(p).is_file()
+    }
     policies = {"greedy": make_policy(actor, "greedy", scaler=scalers.get("shared"))}
     # a variation is part of every fingerprint (only when set: nominal records stay valid)
     vary = () if varied is None else (varied,)

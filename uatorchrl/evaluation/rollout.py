@@ -24,7 +24,10 @@ Backends:
   results already handed to ``on_episode`` stand.
 
 Whatever the backend, a collector that stops with seeds missing raises :class:`EvaluationError`:
-fewer results than seeds are never returned.
+fewer results than seeds are never returned. Each env carries a
+:class:`~uatorchrl.envs.worker_pid.WorkerPid` transform, so
+every result names the process that played it (``"worker_pid"``): which worker (or Ray node's
+actor) played which seed stays on record.
 
 Examples:
     >>> from uatorchrl.evaluation.rollout import EpisodeFolder
@@ -57,8 +60,10 @@ from typing import Any
 from tensordict import TensorDictBase
 from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.collectors.weight_update import WeightUpdaterBase
+from torchrl.envs import EnvBase, TransformedEnv
 
 from uatorchrl.envs.keyframe_env import make_keyframe_env
+from uatorchrl.envs.worker_pid import WORKER_PID_KEY, WorkerPid
 from uatorchrl.errors import ConfigError, UatorchrlError
 from uatorchrl.lockstep import HELP_KEY, LOCKSTEP_KEY, agrees
 
@@ -68,6 +73,12 @@ BACKENDS = ("local", "ray")
 """The values of ``run_episodes(backend=...)`` (the evaluation recipe's ``backend`` key)."""
 
 _RAY_INSTALL = 'pip install -e ".[ray]"'
+
+
+def _env_with_pid(task: str, **kwargs: Any) -> EnvBase:
+    """A worker's env: the keyframe env with :class:`WorkerPid` (picklable as a partial)."""
+    return TransformedEnv(make_keyframe_env(task, **kwargs), WorkerPid())
+
 
 _CHANGED_KEYS = (("action_index", "translation"), ("action_index", "greedy_translation"))
 _SIGNAL_PROBE = ("signals", "max_prob")
@@ -166,10 +177,12 @@ class EpisodeFolder:
         has_changed = all(k in keys for k in _CHANGED_KEYS)
         has_signals = has_changed and _SIGNAL_PROBE in keys and "neighbourhood_score" in keys
         has_digest = all(k in keys for k in _DIGEST_KEYS)
+        has_pid = WORKER_PID_KEY in keys
         finished = []
         for w in range(batch.shape[0]):
             rows = batch[w]
             seeds = rows["episode_seed"].reshape(-1).tolist()
+            pids = rows[WORKER_PID_KEY].reshape(-1).tolist() if has_pid else None
             done = rows["next", "done"].reshape(-1).tolist()
             success = rows["next", "success"].reshape(-1).tolist()
             truncated = rows["next", "truncated"].reshape(-1).tolist()
@@ -212,6 +225,8 @@ class EpisodeFolder:
                     h = ep.setdefault("_digest", hashlib.sha256())
                     for k in _DIGEST_KEYS:
                         h.update(rows[i].get(k).contiguous().numpy().tobytes())
+                if pids is not None:
+                    ep.setdefault(WORKER_PID_KEY, int(pids[i]))
                 ep["keyframes"] += 1
                 ep["planning_failures"] += int(failed[i])
                 ep["changed"] += int(changed[i])
@@ -450,7 +465,8 @@ def run_episodes(
 
     Returns:
         Results ``{"task", "seed", "success", "truncated", "keyframes", "planning_failures",
-        "changed", "elapsed_seconds"}`` (``elapsed_seconds``: since the collector started) in
+        "changed", "elapsed_seconds", "worker_pid"}`` (``elapsed_seconds``: since the collector
+        started; ``worker_pid``: the process that played the episode) in
         the order episodes finished; one per seed. A policy that writes ``("signals", ...)``
         (:func:`uatorchrl.policy.make_policy` does) adds ``"keyframe_log"``: per keyframe, the
         argmax and chosen voxels, the neighbourhood score, every signal and the planning failure.
@@ -489,7 +505,7 @@ def run_episodes(
     env_kwargs = dict(env_kwargs or {})
     chunks = _split(seeds, workers)
     fns = [
-        functools.partial(make_keyframe_env, task, episode_seeds=chunk, **env_kwargs)
+        functools.partial(_env_with_pid, task, episode_seeds=chunk, **env_kwargs)
         for chunk in chunks
     ]
     kw: dict[str, Any] = {

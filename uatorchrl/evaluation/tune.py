@@ -37,6 +37,7 @@ from typing import Any
 from uatorchrl.calibration.sweep import RELEASED
 from uatorchrl.errors import ConfigError
 from uatorchrl.evaluation.elimination import GREEDY, EliminationRule, TaskRace
+from uatorchrl.inputs import read_temperature_file
 from uatorchrl.shipped import check_writable
 
 __all__ = ["CANDIDATES", "candidate_policy_kwargs", "tune"]
@@ -129,7 +130,6 @@ def tune(cfg) -> dict[str, Any]:
     from uatorchrl.envs.tasks import check_keyframe_cuts, keyframe_cuts
     from uatorchrl.evaluation import branching
     from uatorchrl.evaluation.store import EPISODES_FILE, EpisodeLog, read_episodes, sha256_file
-    from uatorchrl.modules import TemperatureScaler
     from uatorchrl.policy import make_policy
 
     names = list(cfg.candidates)
@@ -145,7 +145,7 @@ def tune(cfg) -> dict[str, Any]:
     if missing:
         raise ConfigError(f"tasks {missing} are not the checkpoint's {info['tasks']}")
     seeds = list(split_seeds("calib", cfg.seed_offset, cfg.seed_offset + rule.looks[-1]))
-    scaler = TemperatureScaler.load(cfg.temperatures)
+    scaler = read_temperature_file(cfg.temperatures)
     policies = {GREEDY: make_policy(actor, "greedy", scaler=scaler)}
     for n in names:
         policies[n] = make_policy(

@@ -1,0 +1,96 @@
+"""Every input file a user names on the command line, given badly, ends in one ``error:`` line.
+
+For each command and each key that names a file it reads (a checkpoint, temperatures, a
+selector file, a deployment profile), five bad files: none at the path, binary bytes, text that
+is not JSON, a JSON list, and a JSON object of another kind. Each must exit 2 with a single
+``error: ...`` line that names the key or the file, before any episode or fit runs.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from _tiny_policy import tiny_policy_files
+
+from uatorchrl.cli import run
+
+BAD = {
+    "missing": None,
+    "binary": b"\x80\x00\x01garbage",
+    "not JSON": b"T = 2.0\n",
+    "a JSON list": b"[1, 2]",
+    "another JSON object": b'{"format": "something-else", "a": 1}',
+}
+
+# (command, the key given the bad file, the other arguments: {ckpt}, {temps}, {out} filled in)
+CASES = [
+    ("evaluate", "checkpoint", ["tasks=[PickCube-v1]", "episodes=1", "selector_file=null"]),
+    (
+        "evaluate",
+        "temperatures",
+        ["checkpoint={ckpt}", "tasks=[PickCube-v1]", "episodes=1", "selector_file=null"],
+    ),  # fmt: skip
+    (
+        "evaluate",
+        "selector_file",
+        ["checkpoint={ckpt}", "temperatures={temps}", "tasks=[PickCube-v1]", "episodes=1"],
+    ),  # fmt: skip
+    (
+        "evaluate",
+        "profile",
+        [
+            "checkpoint={ckpt}",
+            "temperatures={temps}",
+            "selector_file=null",
+            "tasks=[PickCube-v1]",
+            "episodes=1",
+        ],
+    ),  # fmt: skip
+    (
+        "online-check",
+        "selector_file",
+        ["checkpoint={ckpt}", "temperatures={temps}", "episodes=1"],
+    ),  # fmt: skip
+    ("tune", "temperatures", ["checkpoint={ckpt}", "tasks=[PickCube-v1]"]),
+    ("calibrate", "compare_temperatures", ["checkpoint={ckpt}", "tasks=[PickCube-v1]"]),
+    ("calibrate", "checkpoint", []),
+    ("sweep", "checkpoint", []),
+]
+
+
+@pytest.fixture(scope="module")
+def policy(tmp_path_factory):
+    return tiny_policy_files(tmp_path_factory.mktemp("policy"))
+
+
+@pytest.mark.parametrize("kind", list(BAD))
+@pytest.mark.parametrize("command, key, rest", CASES, ids=[f"{c}-{k}" for c, k, _ in CASES])
+def test_a_bad_input_file_is_one_error_line(policy, tmp_path, capsys, command, key, rest, kind):
+    ckpt, temps = policy
+    bad = tmp_path / "bad.json"
+    if BAD[kind] is not None:
+        bad.write_bytes(BAD[kind])
+    out = tmp_path / "out"
+    args = [a.format(ckpt=ckpt, temps=temps) for a in rest]
+    args += [f"{key}={bad}", f"out={out}"] + (["progress=false"] if command == "evaluate" else [])
+    capsys.readouterr()
+    assert run(command, args) == 2, (command, key, kind)
+    err = [ln for ln in capsys.readouterr().err.strip().splitlines() if ln.strip()]
+    assert len(err) == 1 and err[0].startswith("error: "), err
+    assert str(bad) in err[0] or f"{key}=" in err[0], err[0]
+    assert not list(tmp_path.glob("out/**/episodes.jsonl*")), "an episode ran"
+
+
+def test_the_shipped_selector_files_read(policy):
+    # the check is not stricter than the files the project ships
+    from pathlib import Path
+
+    from uatorchrl.inputs import read_selector_file
+
+    root = Path(__file__).resolve().parents[1] / "checkpoints"
+    files = sorted(root.rglob("selector.json"))
+    assert files
+    for f in files:
+        assert read_selector_file(f)["chosen"]["selection"]
+        json.loads(f.read_text())

@@ -1,0 +1,85 @@
+"""The recipes' input files, read so that a bad one is one ``error:`` line naming the fix.
+
+A temperature file or a selector file that is missing, not JSON, of another kind or without
+the entries the recipe needs raises :class:`~uatorchrl.errors.ConfigError` (the command line
+prints it as one line and exits 2) instead of a traceback; the message names the config key,
+the file, what is wrong and the command that writes a good one.
+
+Examples:
+    >>> import os, tempfile
+    >>> with tempfile.TemporaryDirectory() as d:
+    ...     p = os.path.join(d, "selector.json")
+    ...     _ = open(p, "w").write("[1, 2]")
+    ...     read_selector_file(p)
+    Traceback (most recent call last):
+    ...
+    uatorchrl.errors.ConfigError: selector_file=...selector.json is not a selector file: it holds a JSON list, not an object with a 'chosen' selector; point it at the selector.json `uatorchrl sweep` wrote, or set selector_file=null
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from uatorchrl.errors import ConfigError
+from uatorchrl.modules.temperature import TemperatureScaler
+
+__all__ = ["read_selector_file", "read_temperature_file"]
+
+_SWEEP_FIX = "point it at the selector.json `uatorchrl sweep` wrote, or set selector_file=null"
+
+
+def read_temperature_file(
+    path: str | os.PathLike, key: str = "temperatures", fix: str = "`uatorchrl calibrate`"
+) -> TemperatureScaler:
+    """The :class:`TemperatureScaler` saved at ``path``.
+
+    Args:
+        path: the file.
+        key: the config key that named it (the message says ``<key>=<path>``).
+        fix: what writes a good file (e.g. ``"`uatorchrl calibrate checkpoint=...`"``).
+
+    Raises:
+        ConfigError: no such file, not JSON, another format or version, no heads, bad values.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{key}={path}: no such file; {fix} writes one")
+    try:
+        return TemperatureScaler.load(path)
+    except (ValueError, KeyError, TypeError) as err:  # not JSON, no heads, bad values
+        raise ConfigError(
+            f"{key}={path}: {err.args[0] if err.args else err}; point it at a file {fix} wrote"
+        ) from err
+
+
+def read_selector_file(path: str | os.PathLike, key: str = "selector_file") -> dict[str, Any]:
+    """The selector file at ``path`` (``uatorchrl sweep``'s ``selector.json``), checked to hold
+    a ``"chosen"`` selector with a ``"selection"`` method.
+
+    Raises:
+        ConfigError: no such file, not JSON, not an object, no ``chosen`` selector.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{key}={path}: no such file; run `uatorchrl sweep` or set {key}=null")
+    try:
+        doc = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ConfigError(
+            f"{key}={path} is not a JSON selector file ({err}); {_SWEEP_FIX}"
+        ) from err
+    if not isinstance(doc, dict):
+        raise ConfigError(
+            f"{key}={path} is not a selector file: it holds a JSON {type(doc).__name__}, not an "
+            f"object with a 'chosen' selector; {_SWEEP_FIX}"
+        )
+    chosen = doc.get("chosen")
+    if not isinstance(chosen, dict) or "selection" not in chosen:
+        raise ConfigError(
+            f"{key}={path} is not a selector file: no 'chosen' selector with a 'selection' "
+            f"method; {_SWEEP_FIX}"
+        )
+    return doc
