@@ -42,6 +42,8 @@
 #                    seeds 2,000,150+: all three on 100 per task, greedy and tuned on 200
 #   tuned_global     the first study's selector on every task (its ua-calibrated), first 100
 #   tuned_report     docs/results/tuned_study.json and its gain-per-task figure
+#   failure_cv       the success predictor, settings by cross-validation on calib rollouts, its
+#                    ECE on the global arm's test episodes -> docs/results/uncertainty_cv.json
 # The var_* stages from var_calib_demos on take VARIATION (default distractors); run them again
 # with VARIATION=$(cat outputs/ten_task/variations/second_variation) if var_choose names one.
 # Environment: CKPT, CAL, OUT, RESULTS (below), NICE (default 0), WORKERS (collector workers,
@@ -393,6 +395,15 @@ stage_tuned_global() {
     "strategies=[ua-calibrated]" "${POOL[@]}" out="$OUT/tuned_global"
 }
 
+# The success predictor with its settings chosen by cross-validation on calib rollouts, judged
+# on the global arm's test episodes (the same ua-calibrated policy; docs/study-plan.md "Changes")
+stage_failure_cv() {
+  run "$U" failure calib="$OUT/calib" test="$OUT/tuned_global" out="$OUT/failure_cv" \
+    selective_risk=max cv_folds=5 "cv_C=[0.1,1.0,10.0]" "cv_weightings=[keyframe,episode]"
+  mkdir -p "$RESULTS"
+  cp "$OUT/failure_cv/uncertainty.json" "$RESULTS/uncertainty_cv.json"
+}
+
 stage_tuned_report() {
   run "$U" study write_shipped=true \
     "arms=[greedy=$TUNED_STUDY:greedy,tuned=$TUNED_STUDY:ua-calibrated,tuned-uncalibrated=$TUNED_STUDY:ua-uncalibrated,global=$OUT/tuned_global:ua-calibrated]" \
@@ -408,7 +419,7 @@ for s in "${stages[@]}"; do
   if ! declare -F "stage_$s" >/dev/null; then
     echo "unknown stage '$s'; stages: ${ALL[*]}; var_experts var_degradation var_choose" \
       "var_calib_demos var_calibrate var_sweep var_online var_study var_report;" \
-      "tune tune_freeze tuned_study tuned_global tuned_report" >&2
+      "tune tune_freeze tuned_study tuned_global tuned_report failure_cv" >&2
     exit 2
   fi
 done

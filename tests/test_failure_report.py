@@ -182,17 +182,13 @@ def test_schema_and_counts(report):
     assert "AUROC, first keyframe" in md and "## Ablation" in md and "## Selective" in md
 
 
-def test_model_and_aurocs_match_sklearn(report, folders):
-    doc, out = report
-    model = json.loads((out / "success_model.json").read_text())
-    feats = model["features"]
-    # refit independently: StandardScaler + LogisticRegression, each keyframe row weighing the
-    # same (the default weighting)
+def _fit_rows(calib, doc, feats):
+    """From the raw files of a calib folder: per episode of this run's strategy, its success,
+    and the (keyframe, features) rows of the episodes the predictor was fitted on (those not in
+    the report's Learn-then-Test hold-out)."""
     ltt = {tuple(e) for e in doc["ltt_episodes"]}
-    X, y, groups = [], [], []
-    calib = folders / "calib"
     fp = json.loads((calib / "run.json").read_text())["fingerprints"][STRATEGY]
-    ok = {}
+    ok, rows = {}, {}
     for line in raw_lines(calib / EPISODES_FILE):
         r = json.loads(line)
         if r["strategy"] == STRATEGY and r["fingerprint"] == fp:
@@ -201,7 +197,21 @@ def test_model_and_aurocs_match_sklearn(report, folders):
         r = json.loads(line)
         key = (r["task"], r["seed"])
         if r["strategy"] == STRATEGY and r["fingerprint"] == fp and key not in ltt:
-            X.append([r[f] for f in feats])
+            rows.setdefault(key, []).append((r["keyframe"], [r[f] for f in feats]))
+    return ok, rows
+
+
+def test_model_and_aurocs_match_sklearn(report, folders):
+    doc, out = report
+    model = json.loads((out / "success_model.json").read_text())
+    feats = model["features"]
+    # refit independently: StandardScaler + LogisticRegression, each keyframe row weighing the
+    # same (the default weighting)
+    X, y, groups = [], [], []
+    ok, rows = _fit_rows(folders / "calib", doc, feats)
+    for key, frames in rows.items():
+        for _, x in frames:
+            X.append(x)
             y.append(int(ok[key]))
             groups.append(key)
     X, y = np.array(X), np.array(y)
@@ -505,3 +515,69 @@ def test_max_risk_threshold_matches_a_direct_call_on_the_max_risk(report, folder
     assert [r["threshold"] for r in doc["selective"]] != [
         r["threshold"] for r in doc_first["selective"]
     ]
+
+
+def test_cross_validated_fit_choice_matches_a_hand_loop(folders, tmp_path):
+    # cv_folds=5: C and weighting chosen from the grid by pooled out-of-fold first-keyframe log
+    # loss over the calib fit episodes. Reference: scikit-learn fitted fold by fold here, with
+    # the folds written out by hand (sorted (task, seed), fold j % 5) and the episode weights
+    # N / (E * rows of the episode); a numpy ECE. No test folder is read (test=null).
+    out = tmp_path / "cv"
+    argv = [f"calib={folders / 'calib'}", "test=null", f"out={out}", "cv_folds=5",
+            "cv_C=[0.01,1.0]", "bootstrap=0"]  # fmt: skip
+    assert main(["failure", *argv]) == 0
+    doc = json.loads((out / "uncertainty.json").read_text())
+    feats = list(doc["model"]["features"])
+    ok, rows = _fit_rows(folders / "calib", doc, feats)
+    keys = sorted(rows)
+    fold = {k: j % 5 for j, k in enumerate(keys)}
+    expected = []
+    for C in (0.01, 1.0):
+        for weighting in ("keyframe", "episode"):
+            p_first, success = [], []
+            for f in range(5):
+                train = [k for k in keys if fold[k] != f]
+                X = np.array([x for k in train for _, x in rows[k]])
+                y = np.array([int(ok[k]) for k in train for _ in rows[k]])
+                n_rows = np.array([len(rows[k]) for k in train for _ in rows[k]])
+                w = np.ones(len(y)) if weighting == "keyframe" else len(y) / (len(train) * n_rows)
+                scaler = StandardScaler().fit(X)
+                clf = LogisticRegression(C=C, max_iter=1000)
+                clf.fit(scaler.transform(X), y, sample_weight=w)
+                for k in (k for k in keys if fold[k] == f):
+                    x0 = min(rows[k])[1]  # the first keyframe's features
+                    p_first.append(clf.predict_proba(scaler.transform([x0]))[0, 1])
+                    success.append(bool(ok[k]))
+            p, s = np.array(p_first), np.array(success)
+            loss = -np.mean(np.where(s, np.log(p), np.log1p(-p)))
+            bins = np.clip(np.ceil(p * 10).astype(int) - 1, 0, 9)  # right-closed, equal width
+            ece = sum(abs(p[bins == b].mean() - s[bins == b].mean()) * (bins == b).mean()
+                      for b in range(10) if (bins == b).any())  # fmt: skip
+            expected.append((C, weighting, loss, ece))
+    got = doc["fit_choice"]["candidates"]
+    assert [(r["C"], r["weighting"]) for r in got] == [(c, w) for c, w, _, _ in expected]
+    for r, (_, _, loss, ece) in zip(got, expected):
+        assert r["log_loss_first"] == pytest.approx(loss, abs=1e-6)
+        assert r["ece_first"] == pytest.approx(ece, abs=1e-6)
+        assert r["episodes"] == len(keys)
+    best = min(range(len(expected)), key=lambda i: expected[i][2])
+    chosen = {"C": expected[best][0], "weighting": expected[best][1]}
+    assert doc["fit_choice"]["chosen"] == chosen
+    # the deployed model is the chosen setting refitted on every fit episode
+    assert (
+        doc["settings"]["C"] == chosen["C"] and doc["settings"]["weighting"] == chosen["weighting"]
+    )
+    assert (doc["model"]["C"], doc["model"]["weighting"]) == (chosen["C"], chosen["weighting"])
+    # the heavy penalty is worse out of fold on this signal-driven data
+    assert expected[best][0] == 1.0
+
+
+def test_cross_validation_errors(folders, tmp_path, capsys):
+    base = [f"calib={folders / 'calib'}", "test=null", f"out={tmp_path / 'x'}", "bootstrap=0"]
+    for bad, names in (("cv_folds=1", "cv_folds must be 0"), ("cv_folds=5 cv_C=[0]", "cv_C must be"),
+                       ("cv_folds=5 cv_weightings=[row]", "cv_weightings"),
+                       ("cv_folds=100000", "needs at least 100000 fit episodes")):  # fmt: skip
+        capsys.readouterr()
+        assert main(["failure", *base, *bad.split()]) == 2, bad
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and names in err[0], (bad, err)

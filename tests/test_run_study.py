@@ -280,3 +280,18 @@ def test_the_third_study_s_stages_tune_freeze_and_run_on_the_registered_seeds(st
     r = _args(rep)
     assert r["primary"] == "[tuned vs greedy]" and r["secondary_seeds"] == "100"
     assert r["out"] == f"{p['RESULTS']}/tuned_study.json" and r["profile"] == f"{cal}/profile.json"
+
+
+def test_the_held_out_ece_stage_fits_by_cross_validation_on_calib_and_reads_the_global_arm(study):
+    run, commands, p = study
+    out = p["OUT"]
+    _write(out / "failure_cv" / "uncertainty.json", {"fit_choice": {}})  # the stand-in writes none
+    res = run("failure_cv")
+    assert res.returncode == 0, res.stderr
+    (c,) = commands()
+    a = _args(c)
+    assert c[0] == "failure" and a["calib"] == f"{out}/calib" and a["test"] == f"{out}/tuned_global"
+    assert (a["cv_folds"], a["cv_C"], a["cv_weightings"]) == (
+        "5", "[0.1,1.0,10.0]", "[keyframe,episode]")  # fmt: skip
+    assert a["selective_risk"] == "max"
+    assert (p["RESULTS"] / "uncertainty_cv.json").is_file()

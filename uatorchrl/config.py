@@ -650,6 +650,17 @@ class FailureConfig:
         "its keyframe) or episode (each episode 1, spread over its rows)",
         "keyframe",
     )
+    cv_folds: int = _help(
+        "k >= 2: choose C and weighting from cv_C x cv_weightings by k-fold cross-validation "
+        "over the calib fit episodes (first-keyframe log loss); 0: C and weighting as given",
+        0,
+    )
+    cv_C: list[float] = _help(
+        "the C values cross-validation tries", factory=lambda: [0.1, 1.0, 10.0]
+    )
+    cv_weightings: list[str] = _help(
+        "the weightings cross-validation tries", factory=lambda: ["keyframe", "episode"]
+    )
     ltt_holdout: float = _help(
         "share of calib episodes kept out of the fit for the thresholds (0: in-sample)", 0.5
     )

@@ -433,6 +433,94 @@ def _fit(
     return fit_success_predictor(data, C=C, isotonic=isotonic, weighting=weighting)
 
 
+def choose_fit_by_cv(
+    calib: Rollouts,
+    fit_part: np.ndarray,
+    features: Sequence[str],
+    *,
+    folds: int,
+    Cs: Sequence[float],
+    weightings: Sequence[str],
+    isotonic: bool = False,
+    bins: int = 10,
+) -> dict[str, Any]:
+    """Choose the success predictor's ``C`` and ``weighting`` by cross-validation on calib data.
+
+    The fit part's episodes are split into ``folds`` folds (sorted ``(task, seed)`` ids, fold
+    ``i`` holds ``ids[i::folds]``, so every task is spread over the folds); each candidate is
+    fitted on the other folds and scored on the held-out one. The criterion is the pooled
+    out-of-fold log loss of P(success) at the first keyframe (a proper scoring rule, on the
+    decision made before acting); the out-of-fold first-keyframe ECE is reported beside it.
+    Ties keep the earlier candidate. No test episode is read.
+
+    Args:
+        calib: the calib rollouts.
+        fit_part: ``[E]`` bool, the episodes the predictor is fitted on.
+        features: its features.
+        folds: ``>= 2``.
+        Cs, weightings: the grid (every pair is a candidate, in this order).
+        isotonic: as the final fit.
+        bins: reliability bins of the reported ECE.
+
+    Returns:
+        ``{"folds", "criterion", "candidates": [{"C", "weighting", "log_loss_first",
+        "ece_first", "episodes"}], "chosen": {"C", "weighting"}}``.
+
+    Raises:
+        ConfigError: fewer fit episodes than folds, a bad grid, one outcome only in a fold's
+            training episodes.
+    """
+    from uatorchrl.modules.success_predictor import success_reliability
+
+    if isinstance(folds, bool) or not isinstance(folds, int) or folds < 2:
+        raise ConfigError(f"cv_folds must be 0 (off) or an integer >= 2, got {folds!r}")
+    bad = [w for w in weightings if w not in ("keyframe", "episode")]
+    if not Cs or not weightings or bad or not all(float(c) > 0 for c in Cs):
+        raise ConfigError(
+            f"cv_C must be a non-empty list of numbers > 0 and cv_weightings a non-empty list of "
+            f"keyframe/episode, got cv_C={list(Cs)}, cv_weightings={list(weightings)}"
+        )
+    idx = np.flatnonzero(fit_part)
+    if idx.size < folds:
+        raise ConfigError(
+            f"cv_folds={folds} needs at least {folds} fit episodes, the calib folder has "
+            f"{idx.size}: lower cv_folds or add calib rollouts"
+        )
+    order = sorted(idx, key=lambda i: (calib.episodes[i]["task"], calib.episodes[i]["seed"]))
+    fold_of = np.full(len(calib.episodes), -1)
+    for j, i in enumerate(order):
+        fold_of[i] = j % folds
+    rows = []
+    for C in Cs:
+        for w in weightings:
+            risk, failed = [], []
+            for f in range(folds):
+                train = fit_part & (fold_of != f)
+                try:
+                    model = _fit(calib, train, features, float(C), isotonic, w)
+                except ValueError as err:
+                    raise ConfigError(
+                        f"cross-validation cannot fit fold {f + 1} of {folds} ({err}); lower "
+                        "cv_folds or add calib rollouts"
+                    ) from None
+                sc = _score(model, calib, fold_of == f)
+                risk.append(sc.first)
+                failed.append(sc.failed)
+            r, y = np.concatenate(risk), np.concatenate(failed)
+            p_fail = np.clip(r, 1e-12, 1 - 1e-12)
+            log_loss = float(-np.mean(np.where(y, np.log(p_fail), np.log1p(-p_fail))))
+            ece = success_reliability(1.0 - r, ~y, n_bins=bins).ece
+            rows.append({"C": float(C), "weighting": w, "log_loss_first": log_loss,
+                         "ece_first": float(ece), "episodes": int(y.size)})  # fmt: skip
+    best = min(range(len(rows)), key=lambda i: (rows[i]["log_loss_first"], i))
+    return {
+        "folds": folds,
+        "criterion": "pooled out-of-fold log loss of P(success) at the first keyframe",
+        "candidates": rows,
+        "chosen": {"C": rows[best]["C"], "weighting": rows[best]["weighting"]},
+    }
+
+
 def failure_report(
     calib_dir: str | os.PathLike,
     test_dir: str | os.PathLike | None,
@@ -455,6 +543,9 @@ def failure_report(
     figures: bool = True,
     conformal_sets: Sequence[Mapping[str, Any]] | None = None,
     conformal_inputs: Mapping[str, Any] | None = None,
+    cv_folds: int = 0,
+    cv_C: Sequence[float] = (0.1, 1.0, 10.0),
+    cv_weightings: Sequence[str] = ("keyframe", "episode"),
 ) -> dict[str, Any]:
     """Fit the success predictor on calib rollouts, judge it on test rollouts, write the report.
 
@@ -488,6 +579,10 @@ def failure_report(
         figures: draw the PNGs (``False``: the numbers only, faster).
         conformal_sets: rows of :func:`conformal_report` to include (``[]`` if none).
         conformal_inputs: their provenance (checkpoint and temperature SHA-256, ...).
+        cv_folds: ``>= 2``: ``C`` and ``weighting`` are chosen from ``cv_C`` x
+            ``cv_weightings`` by :func:`choose_fit_by_cv` on the fit episodes (the report's
+            ``fit_choice``; the given ``C`` and ``weighting`` are then not used); ``0``: as given.
+        cv_C, cv_weightings: the grid of ``cv_folds``.
 
     Returns:
         The ``uncertainty.json`` document.
@@ -538,6 +633,13 @@ def failure_report(
 
     if weighting not in ("keyframe", "episode"):
         raise ConfigError(f"weighting must be 'keyframe' or 'episode', got {weighting!r}")
+    fit_choice = None
+    if cv_folds:
+        fit_choice = choose_fit_by_cv(
+            calib, fit_part, features, folds=cv_folds, Cs=cv_C, weightings=cv_weightings,
+            isotonic=isotonic, bins=bins,
+        )  # fmt: skip
+        C, weighting = fit_choice["chosen"]["C"], fit_choice["chosen"]["weighting"]
 
     def fit(feats: Sequence[str], w: str = weighting):
         try:
@@ -569,6 +671,7 @@ def failure_report(
                 ltt_holdout=ltt_holdout,
                 selective_risk=selective_risk, bound=bound, min_accepted=min_accepted, seed=seed,
             ), conformal_sets=conformal_sets, conformal_inputs=conformal_inputs, figures=figures,
+            fit_choice=fit_choice,
         )  # fmt: skip
     te = score(model, test)
     p_first = 1.0 - te.first
@@ -707,6 +810,7 @@ def failure_report(
             "test_episodes_without_keyframes": test.dropped,
         },
         "model": {"file": MODEL_FILE, "features": list(model.features), **model.info},
+        "fit_choice": fit_choice,
         "ltt_episodes": sorted(
             [e["task"], e["seed"]] for e, h in zip(calib.episodes, ltt_part) if h
         ),
@@ -790,7 +894,7 @@ def _settings(**kw: Any) -> dict[str, Any]:
 
 def _certify_only(
     calib, model, lt, fit_part, ltt_part, held, out: Path, *, locals_for_settings,
-    conformal_sets, conformal_inputs, figures: bool,
+    conformal_sets, conformal_inputs, figures: bool, fit_choice=None,
 ) -> dict[str, Any]:  # fmt: skip
     """``failure_report`` without test rollouts: the model and the Learn-then-Test thresholds."""
     from uatorchrl.calibration.selective import learn_then_test, plot_risk_coverage
@@ -830,6 +934,7 @@ def _certify_only(
             "test_episodes": 0,
         },
         "model": {"file": MODEL_FILE, "features": list(model.features), **model.info},
+        "fit_choice": fit_choice,
         "ltt_episodes": sorted(
             [e["task"], e["seed"]] for e, h in zip(calib.episodes, ltt_part) if h
         ),
@@ -853,6 +958,7 @@ def _certify_only(
             else "held-out ones."
         ),
         "",
+        *_fit_choice_lines(fit_choice),
         "| epsilon | threshold | certified | calib accepted |",
         "|---:|---:|---|---:|",
     ]
@@ -1185,6 +1291,9 @@ def failure(cfg: FailureConfig) -> dict[str, Any]:
         seed=cfg.seed,
         conformal_sets=rows,
         conformal_inputs=inputs,
+        cv_folds=cfg.cv_folds,
+        cv_C=cfg.cv_C,
+        cv_weightings=cfg.cv_weightings,
     )
 
 
@@ -1202,6 +1311,27 @@ def _auc(e: Mapping[str, Any] | None) -> str:
         return "—"
     ci = e.get("ci95")
     return _f(e["value"]) + (f" [{_f(ci[0])}, {_f(ci[1])}]" if ci else "")
+
+
+def _fit_choice_lines(fc: Mapping[str, Any] | None) -> list[str]:
+    """The cross-validation table of the predictor's settings (none when they were given)."""
+    if not fc:
+        return []
+    return [
+        f"## The predictor's settings, by {fc['folds']}-fold cross-validation on calib episodes",
+        "",
+        f"Chosen: C = {fc['chosen']['C']:g}, weighting {fc['chosen']['weighting']} "
+        f"(criterion: {fc['criterion']}).",
+        "",
+        "| C | weighting | log loss, first keyframe | ECE, first keyframe | episodes |",
+        "|---:|---|---:|---:|---:|",
+        *[
+            f"| {r['C']:g} | {r['weighting']} | {_f(r['log_loss_first'], 4)} | "
+            f"{_f(r['ece_first'])} | {r['episodes']} |"
+            for r in fc["candidates"]
+        ],
+        "",
+    ]
 
 
 def _markdown(doc: Mapping[str, Any]) -> str:
@@ -1226,6 +1356,7 @@ def _markdown(doc: Mapping[str, Any]) -> str:
         f"| AUROC, episode (max risk) | {_auc(doc['auroc_episode'])} |",
         f"| ECE of P(success), first keyframe ({s['bins']} bins) | {_f(doc['success_ece'])} |",
         "",
+        *_fit_choice_lines(doc.get("fit_choice")),
         "## By keyframe: the episodes still running",
         "",
         "An episode that reaches keyframe k has not succeeded before it, so the max risk over a "
