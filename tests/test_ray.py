@@ -34,23 +34,20 @@ class SeedScriptedPolicy(nn.Module):
 
     Seeds in ``expert`` replay those keyframe actions; seeds in ``unreachable`` aim 4 cm inside
     the table with collision-aware planning (no plan: a planning failure per keyframe); other
-    seeds stay at the current TCP pose. On ``die_on`` the worker process exits (a killed actor,
-    as when a node is lost); on ``raise_on`` the policy raises.
+    seeds stay at the current TCP pose. On ``raise_on`` the policy raises. (A lost actor is a
+    lost node: the two-node test below removes one.)
     """
 
-    def __init__(self, expert=None, unreachable=(), die_on=None, raise_on=None):
+    def __init__(self, expert=None, unreachable=(), raise_on=None):
         super().__init__()
         self.expert = {int(k): v for k, v in (expert or {}).items()}
         self.unreachable = {int(s) for s in unreachable}
-        self.die_on = die_on
         self.raise_on = raise_on
 
     def forward(self, td):
         seed = int(td["episode_seed"].reshape(-1)[0])
         t = int(td["keyframe"].reshape(-1)[0])
         tcp = td["observation", "tcp_pose"].reshape(-1)
-        if seed == self.die_on:
-            os._exit(1)
         if seed == self.raise_on:
             raise RuntimeError(f"policy failure on seed {seed}")
         if seed in self.expert and t < len(self.expert[seed]):
@@ -151,26 +148,6 @@ def test_ray_gives_the_local_per_seed_outcomes(cluster, expert_actions):
         assert _digests(res) == _digests(local_res), f"{workers} Ray worker(s)"
         assert len(res) == len(seeds) and seen == res
         assert all(r["task"] == TASK for r in res)
-
-
-@pytest.mark.sim
-@pytest.mark.workers
-def test_a_killed_worker_raises_with_the_missing_seeds(cluster):
-    seen = []
-    with pytest.raises(EvaluationError, match="failed or was lost") as info:
-        run_episodes(
-            TASK,
-            SeedScriptedPolicy(die_on=DIE),
-            [STAY, DIE],
-            max_keyframes=1,
-            backend="ray",
-            on_episode=seen.append,
-        )
-    err = info.value
-    assert isinstance(err, UatorchrlError)
-    assert err.task == TASK and err.missing == [DIE]
-    assert TASK in str(err) and f"[{DIE}]" in str(err) and "ActorDiedError" in str(err)
-    assert [r["seed"] for r in seen] == [STAY]  # what finished before the loss stands
 
 
 @pytest.mark.sim
@@ -353,6 +330,7 @@ def test_two_nodes_each_play_seeds_and_a_lost_node_stops_the_run():
         assert len(pids) == 2 and os.getpid() not in pids
         assert {node_of[p] for p in pids} == raylets  # one actor on each node
         missing = info.value.missing
+        assert isinstance(info.value, UatorchrlError)  # the command line's one-line error
         assert info.value.task == TASK and missing
         assert sorted(missing + [r["seed"] for r in seen]) == seeds  # what finished stands
         assert f"[{', '.join(map(str, missing))}]" in str(info.value)

@@ -526,4 +526,4 @@ def test_a_tuned_study_carries_each_task_s_profile_and_its_evidence(folders, tmp
     assert set(doc["profiles"]) == set(TASKS)
     DeploymentProfile({TASKS[0]: entries[TASKS[0]]}).save(tmp_path / "short.json")
     assert main([*base, f"profile={tmp_path / 'short.json'}"]) == 2
-    assert "no entry for the study's tasks" in capsys.readouterr().err
+    assert f"has no entry for ['{TASKS[1]}'" in capsys.readouterr().err

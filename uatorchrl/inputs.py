@@ -20,13 +20,17 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from uatorchrl.errors import ConfigError
 from uatorchrl.modules.temperature import TemperatureScaler
 
-__all__ = ["read_selector_file", "read_temperature_file"]
+if TYPE_CHECKING:
+    from uatorchrl.deployment_profile import DeploymentProfile
+
+__all__ = ["read_profile", "read_selector_file", "read_temperature_file"]
 
 _SWEEP_FIX = "point it at the selector.json `uatorchrl sweep` wrote, or set selector_file=null"
 
@@ -83,3 +87,30 @@ def read_selector_file(path: str | os.PathLike, key: str = "selector_file") -> d
             f"method; {_SWEEP_FIX}"
         )
     return doc
+
+
+def read_profile(
+    path: str | os.PathLike, tasks: Sequence[str], key: str = "profile"
+) -> DeploymentProfile:
+    """The deployment profile at ``path`` (``uatorchrl tune``'s ``profile.json``), checked to
+    hold an entry for every task in ``tasks``.
+
+    Raises:
+        ConfigError: no such file, not a profile, or a task without an entry (the message names
+            the tasks and the ``uatorchrl tune`` command that adds them).
+    """
+    from uatorchrl.deployment_profile import load_profile  # noqa: PLC0415
+
+    try:
+        profile = load_profile(path)
+    except (OSError, ValueError) as err:
+        raise ConfigError(
+            f"{key}: {err}; point it at a profile `uatorchrl tune` wrote (profile.json)"
+        ) from err
+    missing = [t for t in tasks if t not in profile.tasks]
+    if missing:
+        raise ConfigError(
+            f"{key}={path} has no entry for {missing} (it has {sorted(profile.tasks)}): tune "
+            f"them (`uatorchrl tune tasks=[{','.join(missing)}]`) or leave them out of tasks"
+        )
+    return profile

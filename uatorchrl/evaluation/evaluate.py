@@ -47,7 +47,7 @@ from uatorchrl.evaluation.store import (
     sha256_file,
     write_run_file,
 )
-from uatorchrl.inputs import read_selector_file, read_temperature_file
+from uatorchrl.inputs import read_profile, read_selector_file, read_temperature_file
 from uatorchrl.loggers import check_logger, make_logger
 
 __all__ = ["evaluate", "resolve"]
@@ -142,8 +142,6 @@ def _check_selector(selector: dict[str, Any]) -> None:
 def _resolve_profile(cfg: EvaluateConfig, tasks: list[str], explicit: set[str]):
     """The deployment profile of ``cfg.profile``, checked against the run: it covers every task,
     and no selector key or file competes with it."""
-    from uatorchrl.deployment_profile import load_profile
-
     # the default config's selector file gives way; one set on the command line clashes
     clash = sorted(k for k in explicit if k == "selector" or k.startswith("selector."))
     if cfg.selector_file and "selector_file" in explicit:
@@ -153,19 +151,7 @@ def _resolve_profile(cfg: EvaluateConfig, tasks: list[str], explicit: set[str]):
         raise ConfigError(
             f"profile={cfg.profile} gives each task its selector; {given} would too: set one"
         )
-    try:
-        profile = load_profile(cfg.profile)
-    except (OSError, ValueError) as err:
-        raise ConfigError(
-            f"profile: {err}; point it at a profile `uatorchrl tune` wrote (profile.json)"
-        ) from err
-    missing = [t for t in tasks if t not in profile.tasks]
-    if missing:
-        raise ConfigError(
-            f"profile={cfg.profile} has no entry for {missing} (it has {sorted(profile.tasks)}): "
-            f"tune them (`uatorchrl tune tasks=[{','.join(missing)}]`) or leave them out of tasks"
-        )
-    return profile
+    return read_profile(cfg.profile, tasks)
 
 
 def _check_positive(name: str, value: Any) -> None:

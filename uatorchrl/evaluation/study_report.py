@@ -845,15 +845,9 @@ def _profiles(path: str, tasks: list[str]) -> dict[str, Any]:
     Raises:
         ConfigError: an unreadable profile, or one without an entry for a task of the study.
     """
-    from uatorchrl.deployment_profile import load_profile
+    from uatorchrl.inputs import read_profile
 
-    try:
-        profile = load_profile(path)
-    except (OSError, ValueError) as err:
-        raise ConfigError(f"profile: {err}") from err
-    missing = [t for t in tasks if t not in profile.tasks]
-    if missing:
-        raise ConfigError(f"profile {path} has no entry for the study's tasks {missing}")
+    profile = read_profile(path, tasks)
     return {
         t: {
             "selector": dict(profile.tasks[t].selector),
