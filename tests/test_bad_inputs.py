@@ -52,7 +52,11 @@ CASES = [
         "selector_file",
         ["checkpoint={ckpt}", "temperatures={temps}", "episodes=1"],
     ),  # fmt: skip
+    ("online-check", "temperatures", ["checkpoint={ckpt}", "selector_file={sel}", "episodes=1"]),
+    ("online-check", "checkpoint", ["temperatures={temps}", "selector_file={sel}", "episodes=1"]),
     ("tune", "temperatures", ["checkpoint={ckpt}", "tasks=[PickCube-v1]"]),
+    ("tune", "checkpoint", ["temperatures={temps}", "tasks=[PickCube-v1]"]),
+    ("failure", "calib", ["test=null"]),
     ("calibrate", "compare_temperatures", ["checkpoint={ckpt}", "tasks=[PickCube-v1]"]),
     ("calibrate", "checkpoint", []),
     ("sweep", "checkpoint", []),
@@ -61,18 +65,29 @@ CASES = [
 
 @pytest.fixture(scope="module")
 def policy(tmp_path_factory):
-    return tiny_policy_files(tmp_path_factory.mktemp("policy"))
+    """(checkpoint, temperatures, a selector file of sweep's shape): good files for the keys
+    not under test."""
+    folder = tmp_path_factory.mktemp("policy")
+    ckpt, temps = tiny_policy_files(folder)
+    sel = folder / "selector.json"
+    rows = [{"method": "greedy", "tau": None, "distance": "euclidean", "search_size": None,
+             "hit_rate": 0.2},
+            {"method": "exact", "tau": 2.0, "distance": "euclidean", "search_size": None,
+             "hit_rate": 0.3}]  # fmt: skip
+    sel.write_text(json.dumps({"chosen": {"tau": 2.0, "distance": "euclidean",
+                                          "selection": "exact"}, "candidates": rows}))  # fmt: skip
+    return ckpt, temps, sel
 
 
 @pytest.mark.parametrize("kind", list(BAD))
 @pytest.mark.parametrize("command, key, rest", CASES, ids=[f"{c}-{k}" for c, k, _ in CASES])
 def test_a_bad_input_file_is_one_error_line(policy, tmp_path, capsys, command, key, rest, kind):
-    ckpt, temps = policy
+    ckpt, temps, sel = policy
     bad = tmp_path / "bad.json"
     if BAD[kind] is not None:
         bad.write_bytes(BAD[kind])
     out = tmp_path / "out"
-    args = [a.format(ckpt=ckpt, temps=temps) for a in rest]
+    args = [a.format(ckpt=ckpt, temps=temps, sel=sel) for a in rest]
     args += [f"{key}={bad}", f"out={out}"] + (["progress=false"] if command == "evaluate" else [])
     capsys.readouterr()
     assert run(command, args) == 2, (command, key, kind)
