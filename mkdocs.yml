@@ -10,7 +10,12 @@ nav:
   - Home: index.md
   - User guide: user-guide.md
   - Results in one page: results-summary.md
-  - Results: results.md
+  - Results:
+      - The studies: results.md
+      - Ten-task study: studies/ten-task.md
+      - Under distractors: studies/distractors.md
+      - Six-task study: studies/six-task.md
+      - Where and when they ran: studies/provenance.md
   - Study plan: study-plan.md
   - Failure prediction: uncertainty.md
   - Model card: model-card.md

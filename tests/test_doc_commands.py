@@ -13,7 +13,7 @@ import pytest
 from uatorchrl.cli import COMMANDS, parse
 
 ROOT = Path(__file__).resolve().parents[1]
-PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
 _PLACEHOLDER = re.compile(r"<[^>]+>")  # <folder>, <head>:6379 ... stand for the user's values
 
 

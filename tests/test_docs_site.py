@@ -24,3 +24,6 @@ def test_the_site_builds_strict_with_the_api_reference(tmp_path):
     # a figure that lives beside its run is on the site too
     assert (site / "_repo" / "outputs" / "ten_task" / "study" / "figure2.png").is_file()
     assert (site / "results" / "index.html").is_file()
+    # one page per study; a study page (one folder down) shows its run's figure
+    page = (site / "studies" / "ten-task" / "index.html").read_text()
+    assert "_repo/outputs/ten_task/study/figure2.png" in page
