@@ -62,9 +62,9 @@ from uatorchrl.envs.keyframe_env import ManiSkillKeyframeEnv
 from uatorchrl.envs.study_env import StudyEnv
 from uatorchrl.envs.tasks import demo_cuts
 from uatorchrl.evaluation.branching import BranchBook
+from uatorchrl.evaluation.branching_policy import BranchingPolicy
 from uatorchrl.evaluation.evaluate import resolve
 from uatorchrl.evaluation.store import read_episodes
-from uatorchrl.lockstep import BranchingPolicy
 from uatorchrl.modules import TemperatureScaler
 from uatorchrl.policy import BASE_STRATEGIES, make_policy
 from uatorchrl.profiling import ENV_VAR, read_stage_clocks

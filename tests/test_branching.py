@@ -14,8 +14,8 @@ from _logs import raw_lines
 from tensordict import TensorDict
 
 from uatorchrl.evaluation.branching import BranchBook, BranchDivergenceError, run_branching
+from uatorchrl.evaluation.branching_policy import BranchingPolicy
 from uatorchrl.evaluation.rollout import EpisodeFolder, run_episodes
-from uatorchrl.lockstep import BranchingPolicy
 from uatorchrl.modules import SuccessModel, TemperatureScaler, VoxelActor, VoxelActorConfig
 from uatorchrl.policy import make_policy
 

@@ -150,7 +150,8 @@ def test_abstain_policy_errors():
 
 def test_a_help_request_is_a_different_action_for_lockstep_and_branching():
     from uatorchrl.evaluation.branching import _discrete
-    from uatorchrl.lockstep import BranchingPolicy, LockstepPolicy, agrees
+    from uatorchrl.evaluation.branching_policy import BranchingPolicy
+    from uatorchrl.lockstep import LockstepPolicy, agrees
 
     actor = VoxelActor.from_config(CFG)
     policies = {

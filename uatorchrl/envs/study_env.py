@@ -15,7 +15,7 @@ own ``step`` (so the keyframe counter, the budget, the time feature and the last
 which the planner's obstacles come from, are those of the unbranched episode) and returns the
 observation of the first keyframe still to decide. Every observation also carries the item's id
 under ``("study", "item")`` and the strategy the policy executes under ``("study", "lead")``
-(an index into the policy's strategies, :class:`~uatorchrl.lockstep.BranchingPolicy`).
+(an index into the policy's strategies, :class:`~uatorchrl.evaluation.branching_policy.BranchingPolicy`).
 
 The env truncates an episode after ``max_keyframes`` keyframes itself, replayed ones included
 (a collector's ``max_frames_per_traj`` counts only the steps it saw).

@@ -9,7 +9,7 @@ see the same observation until their actions differ. :func:`run_branching` explo
   ``(task, strategy)``, no scene built for a seed nobody asked for); the main process hands them
   work items through a manager queue;
 * per ``(task, seed)`` one episode starts with every pending strategy in its *group*, behind a
-  lead (greedy where it is pending); a :class:`~uatorchrl.lockstep.BranchingPolicy` runs the
+  lead (greedy where it is pending); a :class:`~uatorchrl.evaluation.branching_policy.BranchingPolicy` runs the
   voxelizer and the actor once per keyframe and every strategy's own stages;
 * at the first keyframe ``j`` where a strategy's discrete action (every head,
   :func:`~uatorchrl.lockstep.agrees`) differs from the lead's, it leaves the group; those that
@@ -85,6 +85,7 @@ from tensordict import TensorDictBase
 
 from uatorchrl.envs.keyframe_env import _die_with_parent
 from uatorchrl.envs.study_env import ITEM_KEY, make_study_env
+from uatorchrl.evaluation.branching_policy import BranchingPolicy
 from uatorchrl.evaluation.rollout import (
     _CHANGED_KEYS,
     _DIGEST_KEYS,
@@ -93,7 +94,7 @@ from uatorchrl.evaluation.rollout import (
     FrozenPolicy,
     _keyframe_rows,
 )
-from uatorchrl.lockstep import _DISCRETE, HELP_KEY, LOCKSTEP_KEY, BranchingPolicy, agrees
+from uatorchrl.lockstep import _DISCRETE, HELP_KEY, LOCKSTEP_KEY, agrees
 from uatorchrl.profiling import CLOCK
 
 __all__ = ["DEFAULT_EPISODE_TIMEOUT", "BranchBook", "BranchDivergenceError", "run_branching"]
@@ -171,7 +172,7 @@ class BranchBook:
     Args:
         pending: ``(task, strategy) -> seeds`` still to run.
         strategies: the policy's strategies, in the order ``("study", "lead")`` indexes
-            (:attr:`~uatorchrl.lockstep.BranchingPolicy.strategies`).
+            (:attr:`~uatorchrl.evaluation.branching_policy.BranchingPolicy.strategies`).
 
     Each ``(task, seed)`` starts as one root item whose group is every strategy pending on it,
     led by greedy where it is pending (else the first); roots are handed out task by task, in
@@ -394,7 +395,7 @@ def run_branching(
         pending: ``(task, strategy) -> seeds`` to run (seeds paired across strategies share
             episodes while the strategies agree).
         policies: strategy -> :func:`uatorchrl.policy.make_policy` output (one actor), or a
-            :class:`~uatorchrl.lockstep.BranchingPolicy` of them.
+            :class:`~uatorchrl.evaluation.branching_policy.BranchingPolicy` of them.
         workers: collector worker processes; each keeps one keyframe env per task it meets.
         max_keyframes: keyframes after which an episode is truncated (``None``: each task's
             budget), as :func:`~uatorchrl.evaluation.rollout.run_episodes`' ``max_keyframes``;
