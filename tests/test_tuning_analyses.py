@@ -127,3 +127,11 @@ def test_proxy_agreement_by_hand(tmp_path):
     # T2: both put greedy first (offline 0.9, online 0.75)
     assert t2["spearman"] == pytest.approx(1.0) and t2["agree"]
     assert doc["agree_tasks"] == 1
+    # another offline score in place of the sweep's (e.g. the counterfactual one): level-5 too
+    other = {"greedy": {"T1": 0.1, "T2": 0.9}, "exact-2": {"T1": 0.2, "T2": 0.8},
+             "exact-5": {"T1": 0.3, "T2": 0.1}, "level-5": {"T1": 0.4, "T2": 0.2}}  # fmt: skip
+    doc = proxy_agreement(folder, offline=other)
+    assert doc["unscored"] == [] and doc["tasks"]["T1"]["spearman"] == pytest.approx(1.0)
+    assert doc["tasks"]["T1"]["agree"] and doc["agree_tasks"] == 2
+    with pytest.raises(ValueError, match="give one offline score"):
+        proxy_agreement(folder, sel, offline=other)

@@ -49,7 +49,11 @@ def sweep_row(rows: Sequence[Mapping[str, Any]], settings: Mapping[str, Any]) ->
 
 
 def proxy_agreement(
-    tune_folder: str | os.PathLike, selector_file: str | os.PathLike, *, seeds: int | None = None
+    tune_folder: str | os.PathLike,
+    selector_file: str | os.PathLike | None = None,
+    *,
+    seeds: int | None = None,
+    offline: Mapping[str, Mapping[str, float]] | None = None,
 ) -> dict[str, Any]:
     """Per task: offline hit rate and online success of each candidate the sweep scored, their
     Spearman correlation and whether the two agree on the best.
@@ -59,6 +63,9 @@ def proxy_agreement(
         selector_file: the sweep's ``selector.json`` (per-task hit rates of its candidates).
         seeds: online success on the first this many seeds of each task (``None``: the first
             look's, which every policy played).
+        offline: another offline score instead of the sweep's hit rate: candidate name (the
+            tuning's, ``"greedy"`` included) -> task -> score (e.g. the counterfactual
+            one-keyframe score, :mod:`uatorchrl.studies.counterfactual_check`).
 
     Returns:
         ``{"seeds", "tasks": {task: {"candidates": {name: {"offline", "online"}}, "spearman",
@@ -71,14 +78,19 @@ def proxy_agreement(
 
     folder = Path(tune_folder)
     doc = json.loads((folder / TUNE_FILE).read_text())
-    rows = json.loads(Path(selector_file).read_text())["candidates"]
+    if (selector_file is None) == (offline is None):
+        raise ValueError("give one offline score: selector_file (the sweep's) or offline")
     n = int(seeds or doc["rule"]["looks"][0])
     first = doc["seeds"]["first"]
     wanted = set(range(first, first + n))
     names = ["greedy", *doc["candidates"]]
     settings = {"greedy": {"method": "greedy"}, **{k: CANDIDATES[k] for k in doc["candidates"]}}
-    offline = {k: sweep_row(rows, s) for k, s in settings.items()}
-    scored = [k for k in names if offline[k] is not None]
+    if offline is None:
+        rows = json.loads(Path(selector_file).read_text())["candidates"]
+        table = {k: sweep_row(rows, s) for k, s in settings.items()}
+    else:
+        table = {k: ({"per_task": dict(offline[k])} if k in offline else None) for k in names}
+    scored = [k for k in names if table[k] is not None]
     online: dict[tuple[str, str], list[int]] = {}
     for r in read_episodes(folder):
         if r.get("seed") in wanted:
@@ -92,8 +104,9 @@ def proxy_agreement(
         cands = {}
         for k in scored:
             got = online.get((task, k), [])
-            if len(got) == n and task in offline[k]["per_task"]:
-                cands[k] = {"offline": float(offline[k]["per_task"][task]),
+            score = table[k]["per_task"].get(task)
+            if len(got) == n and score is not None:
+                cands[k] = {"offline": float(score),
                             "online": float(np.mean(got))}  # fmt: skip
         if len(cands) < 3:
             continue
