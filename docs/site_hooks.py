@@ -48,3 +48,17 @@ def on_page_markdown(markdown, page, config, files):  # noqa: ARG001 - the mkdoc
         return "](" + "../" * depth + "_repo/" + rest + ")"
 
     return _LINK.sub(repl, markdown)
+
+
+# The docstrings cross-reference in Sphinx's roles (":class:`~a.b.C`"), which mkdocstrings'
+# Markdown leaves as text before the code span; the site shows the name alone (the last part
+# with "~", as Sphinx does).
+_ROLE = re.compile(r":(?:class|func|meth|mod|data|attr|exc|obj):<code>(~?)([^<]+)</code>")
+
+
+def on_page_content(html, page, config, files):  # noqa: ARG001 - the mkdocs hook signature
+    """Sphinx roles in the API pages' docstrings become plain code spans."""
+    return _ROLE.sub(
+        lambda m: f"<code>{m.group(2).rsplit('.', 1)[-1] if m.group(1) else m.group(2)}</code>",
+        html,
+    )

@@ -21,6 +21,8 @@ def test_the_site_builds_strict_with_the_api_reference(tmp_path):
     assert res.returncode == 0, res.stderr[-3000:]
     api = (site / "api" / "modules" / "index.html").read_text()
     assert "TemperatureScaler" in api and "UncertaintyAwareSelector" in api
+    # the docstrings' Sphinx roles (":meth:`save`") show as the names alone
+    assert ":meth:" not in api and ":class:" not in api and "<code>save</code>" in api
     # a figure that lives beside its run is on the site too
     assert (site / "_repo" / "outputs" / "ten_task" / "study" / "figure2.png").is_file()
     assert (site / "results" / "index.html").is_file()
