@@ -19,8 +19,8 @@ from __future__ import annotations
 import sys
 
 from uatorchrl.cli import parse, report_errors
-from uatorchrl.learning_curve import plot_learning_curve
-from uatorchrl.trainer import train
+from uatorchrl.training.learning_curve import plot_learning_curve
+from uatorchrl.training.trainer import train
 
 
 @report_errors

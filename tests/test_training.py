@@ -1,7 +1,7 @@
 """Training: BC loss, SE(3) augmentation, batch preparation, and the trainer (real demos).
 
 Two real PickCube-v1 expert episodes are recorded once for the module (as tests/test_demos.py
-does); :func:`uatorchrl.trainer.train` runs a tiny actor (16^3 voxels) for a few steps on them.
+does); :func:`uatorchrl.training.trainer.train` runs a tiny actor (16^3 voxels) for a few steps on them.
 """
 
 from __future__ import annotations
@@ -17,10 +17,10 @@ from uatorchrl.checkpoint import CheckpointError
 from uatorchrl.cli import run
 from uatorchrl.config import TrainConfig, load_config
 from uatorchrl.data.augmentation import augment_keyframes, quat_multiply, se3_augment, yaw_matrix
-from uatorchrl.learning_curve import plot_learning_curve, read_scalars
 from uatorchrl.modules import VoxelActor, VoxelActorConfig, Voxelizer, encode_action
-from uatorchrl.trainer import train
 from uatorchrl.training import bc_loss, head_metrics, learning_rate, prepare_batch
+from uatorchrl.training.learning_curve import plot_learning_curve, read_scalars
+from uatorchrl.training.trainer import train
 
 torch.set_num_threads(1)
 
@@ -418,7 +418,7 @@ def test_a_resumed_run_keeps_its_held_out_episodes(demo_root):
     # re-recorded demos can differ in a few seeds, which moves a fresh split: the checkpoint's
     # held-out episodes stay held out (never trained on), those missing from the demos drop out
     from uatorchrl.data.demos import load_demos
-    from uatorchrl.trainer import load_keyframes
+    from uatorchrl.training.trainer import load_keyframes
 
     cfg = _cfg(demo_root, "unused")
     _, _, fresh, _, _ = load_keyframes(cfg, [TASK])
@@ -436,7 +436,7 @@ def test_a_resumed_run_keeps_its_held_out_episodes(demo_root):
 
 def test_validation_per_task_is_each_task_s_own_validation(demo_root, tmp_path):
     from uatorchrl.checkpoint import load_actor
-    from uatorchrl.trainer import load_keyframes, model_config, validate
+    from uatorchrl.training.trainer import load_keyframes, model_config, validate
 
     out = tmp_path / "run"
     cfg = _cfg(demo_root, out, "steps=1")
@@ -456,3 +456,18 @@ def test_validation_per_task_is_each_task_s_own_validation(demo_root, tmp_path):
     plain = validate(actor, kf, vox, model_cfg, cfg)  # the mean over tasks is the plain mean
     assert "per_task" not in plain
     assert {k: got[k] for k in plain} == pytest.approx(plain, rel=1e-5)
+
+
+def test_the_old_module_names_still_import_with_a_deprecation_warning():
+    import importlib
+    import sys
+
+    import uatorchrl.training.learning_curve as curve
+    import uatorchrl.training.trainer as trainer
+
+    for old, new in (("uatorchrl.trainer", trainer), ("uatorchrl.learning_curve", curve)):
+        sys.modules.pop(old, None)
+        with pytest.warns(DeprecationWarning, match="moved to uatorchrl.training"):
+            mod = importlib.import_module(old)
+        assert all(getattr(mod, n) is getattr(new, n) for n in new.__all__)
+    assert sys.modules["uatorchrl.trainer"].validate is trainer.validate  # not only __all__

@@ -91,8 +91,8 @@ def run_demos(cfg: DemosConfig) -> None:
 
 def run_train(cfg: TrainConfig) -> None:
     """Train (or resume); prints the final step, validation metrics and the learning curve."""
-    from uatorchrl.learning_curve import plot_learning_curve
-    from uatorchrl.trainer import train
+    from uatorchrl.training.learning_curve import plot_learning_curve
+    from uatorchrl.training.trainer import train
 
     result = train(cfg)
     print(f"step {result['step']}; policy {result['policy']}; val {result['val']}")

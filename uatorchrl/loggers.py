@@ -1,7 +1,7 @@
 """TorchRL loggers for training and evaluation, with a clear error when a backend is missing.
 
 ``kind`` is one of :data:`LOGGERS`: ``"csv"`` (always available; ``<out>/logs/scalars/<group>/
-<name>.csv``, what :mod:`uatorchrl.learning_curve` reads), ``"tensorboard"``, ``"wandb"``
+<name>.csv``, what :mod:`uatorchrl.training.learning_curve` reads), ``"tensorboard"``, ``"wandb"``
 (offline unless ``WANDB_MODE`` says otherwise) or ``"mlflow"`` (a file store under ``<out>``
 unless ``MLFLOW_TRACKING_URI`` is set). The three optional ones are the project's extras:
 ``pip install -e ".[tensorboard]"`` and so on.
