@@ -21,7 +21,7 @@ import sys
 from pathlib import Path
 
 from uatorchrl.cli import parse, report_errors
-from uatorchrl.evaluation.failure_report import TABLES_FILE, failure
+from uatorchrl.studies.failure_report import TABLES_FILE, failure
 
 
 @report_errors

@@ -18,9 +18,9 @@ import argparse
 import json
 from pathlib import Path
 
-from uatorchrl.evaluation.proxy_check import proxy_agreement
 from uatorchrl.machine import machine_summary
 from uatorchrl.studies.counterfactual_check import counterfactual_check
+from uatorchrl.studies.proxy_check import proxy_agreement
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -3,7 +3,7 @@
 Reads the ten-task study's released arm (the authors' setting, first 100 test seeds per task,
 ``outputs/ten_task/released``) against its greedy arm on the same seeds
 (``outputs/ten_task/study``), splits every move into up / towards the cube / sideways
-(:mod:`uatorchrl.evaluation.move_directions`; the cube's position from resetting each seed's
+(:mod:`uatorchrl.studies.move_directions`; the cube's position from resetting each seed's
 scene) and writes ``docs/results/move_directions.json`` (the per-group means; ``--moves``: every
 move too) and ``docs/figures/move_directions.png``.
 
@@ -18,8 +18,8 @@ import argparse
 import json
 from pathlib import Path
 
-from uatorchrl.evaluation.move_directions import move_directions, plot_moves
 from uatorchrl.machine import machine_summary
+from uatorchrl.studies.move_directions import move_directions, plot_moves
 
 ROOT = Path(__file__).resolve().parents[1]
 

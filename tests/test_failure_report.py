@@ -1,4 +1,4 @@
-"""The failure-prediction report (uatorchrl/evaluation/failure_report.py, ``uatorchrl failure``)
+"""The failure-prediction report (uatorchrl/studies/failure_report.py, ``uatorchrl failure``)
 end to end on hand-made evaluation folders (no simulation), against independent computations:
 scikit-learn's logistic regression and roc_auc_score on the same rows, learn_then_test called
 directly, a numpy ECE, a numpy softmax and the Clopper-Pearson formula for the conformal sets."""
@@ -22,15 +22,6 @@ from uatorchrl.calibration.selective import learn_then_test
 from uatorchrl.cli import main
 from uatorchrl.config import ConformalSetsConfig, FailureConfig, load_config
 from uatorchrl.errors import ConfigError
-from uatorchrl.evaluation.failure_report import (
-    ABLATIONS,
-    DEFAULT_FEATURES,
-    TranslationLogits,
-    conformal_report,
-    conformal_rows,
-    failure_report,
-    load_rollouts,
-)
 from uatorchrl.evaluation.store import (
     EPISODES_FILE,
     KEYFRAMES_FILE,
@@ -39,6 +30,15 @@ from uatorchrl.evaluation.store import (
     write_run_file,
 )
 from uatorchrl.heads import HEADS
+from uatorchrl.studies.failure_report import (
+    ABLATIONS,
+    DEFAULT_FEATURES,
+    TranslationLogits,
+    conformal_report,
+    conformal_rows,
+    failure_report,
+    load_rollouts,
+)
 
 TASKS = ["PickCube-v1", "PushCube-v1"]
 STRATEGY = "ua-calibrated"

@@ -157,15 +157,3 @@ def test_agrees_compares_every_head():
             batch_size=[2],
         )
         assert agrees(td, "x").tolist() == [False, True], head
-
-
-def test_branching_policy_moved_with_a_deprecation_warning():
-    from uatorchrl.evaluation.branching_policy import BranchingPolicy
-
-    with pytest.warns(DeprecationWarning, match="uatorchrl.evaluation.branching_policy"):
-        from uatorchrl.lockstep import BranchingPolicy as old
-    assert old is BranchingPolicy
-    with pytest.raises(AttributeError):
-        import uatorchrl.lockstep as lockstep
-
-        lockstep.NoSuchThing  # noqa: B018

@@ -21,7 +21,7 @@ from uatorchrl.evaluation.store import (
     keyframe_blocks,
     write_run_file,
 )
-from uatorchrl.evaluation.study_report import (
+from uatorchrl.studies.study_report import (
     holm,
     load_arm,
     parse_arm,
@@ -480,7 +480,7 @@ def test_an_arm_of_another_condition_is_paired_with_its_own_greedy(tmp_path):
 def test_gain_figure_keeps_long_labels_inside(folders, tmp_path, monkeypatch):
     # the second study's arm names ("ua-calibrated@stale_calibration") made the gain axis'
     # label longer than the axis: it ran off the top and bottom of the PNG
-    import uatorchrl.evaluation.study_report as report
+    import uatorchrl.studies.study_report as report
 
     root, _ = folders
     long_a, long_b = "ua-calibrated@stale_calibration", "greedy@stale_calibration"

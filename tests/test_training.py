@@ -456,18 +456,3 @@ def test_validation_per_task_is_each_task_s_own_validation(demo_root, tmp_path):
     plain = validate(actor, kf, vox, model_cfg, cfg)  # the mean over tasks is the plain mean
     assert "per_task" not in plain
     assert {k: got[k] for k in plain} == pytest.approx(plain, rel=1e-5)
-
-
-def test_the_old_module_names_still_import_with_a_deprecation_warning():
-    import importlib
-    import sys
-
-    import uatorchrl.training.learning_curve as curve
-    import uatorchrl.training.trainer as trainer
-
-    for old, new in (("uatorchrl.trainer", trainer), ("uatorchrl.learning_curve", curve)):
-        sys.modules.pop(old, None)
-        with pytest.warns(DeprecationWarning, match="moved to uatorchrl.training"):
-            mod = importlib.import_module(old)
-        assert all(getattr(mod, n) is getattr(new, n) for n in new.__all__)
-    assert sys.modules["uatorchrl.trainer"].validate is trainer.validate  # not only __all__

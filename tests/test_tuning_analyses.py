@@ -9,8 +9,6 @@ import math
 
 import pytest
 
-from uatorchrl.evaluation.move_directions import move_components, move_directions, plot_moves
-from uatorchrl.evaluation.proxy_check import proxy_agreement, sweep_row
 from uatorchrl.evaluation.store import (
     EPISODES_FILE,
     KEYFRAMES_FILE,
@@ -19,6 +17,8 @@ from uatorchrl.evaluation.store import (
     write_run_file,
 )
 from uatorchrl.evaluation.tune import CANDIDATES
+from uatorchrl.studies.move_directions import move_components, move_directions, plot_moves
+from uatorchrl.studies.proxy_check import proxy_agreement, sweep_row
 
 TASK = "PushCube-v1"
 SEEDS = [2_000_000, 2_000_001, 2_000_002]

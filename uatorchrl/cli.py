@@ -189,7 +189,7 @@ def run_export_trajectories(cfg: ExportTrajectoriesConfig) -> None:
 
 def run_failure(cfg: FailureConfig) -> None:
     """Failure prediction, selective deployment and conformal sets; print the tables."""
-    from uatorchrl.evaluation.failure_report import TABLES_FILE, failure
+    from uatorchrl.studies.failure_report import TABLES_FILE, failure
 
     failure(cfg)
     print(Path(cfg.out, TABLES_FILE).read_text())
@@ -231,7 +231,7 @@ def run_tune(cfg: TuneConfig) -> None:
 
 def run_study(cfg: StudyConfig) -> None:
     """study.json and the gain-per-task figure from evaluation folders; print the comparisons."""
-    from uatorchrl.evaluation.study_report import study
+    from uatorchrl.studies.study_report import study
 
     doc = study(cfg)
     for c in doc["comparisons"]:

@@ -378,9 +378,9 @@ def resolve_abstain(cfg: AbstainConfig) -> dict[str, Any]:
         ConfigError: no report and no threshold, a report without a certified threshold at
             ``epsilon``, a missing or unreadable model, an unknown rule.
     """
-    from uatorchrl.evaluation.failure_report import MODEL_FILE
     from uatorchrl.modules import load_success_model
     from uatorchrl.modules.help_request import HELP_RULES
+    from uatorchrl.studies.failure_report import MODEL_FILE
 
     threshold, rule, model = cfg.threshold, cfg.rule, cfg.model
     if cfg.report is not None:
