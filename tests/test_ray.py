@@ -294,8 +294,8 @@ def test_two_nodes_each_play_seeds_and_a_lost_node_stops_the_run():
     """A two-node cluster on one machine (``ray.cluster_utils.Cluster``, one CPU per node, a
     head without CPUs): the first batch's two episodes come from two actors on the two nodes
     (two worker PIDs, neither the driver's); the second node then goes down hard, which raises
-    an EvaluationError naming every seed without a result; a rerun of those seeds on a
-    replacement node completes them, nothing played twice. Runs last in this file: it takes the
+    an EvaluationError naming every seed without a result; a rerun of those seeds on the node
+    that is left completes them, nothing played twice. Runs last in this file: it takes the
     module's local instance down."""
     import time
 
@@ -314,7 +314,8 @@ def test_two_nodes_each_play_seeds_and_a_lost_node_stops_the_run():
     )
     try:
         nodes = [c.add_node(num_cpus=1) for _ in range(2)]
-        raylets = {n.all_processes["raylet"][0].process.pid for n in nodes}
+        raylet_of_node = [n.all_processes["raylet"][0].process.pid for n in nodes]
+        raylets = set(raylet_of_node)
         seen, node_of = [], {}
 
         def remove_a_node(r):  # once both actors have played an episode, a node goes down
@@ -335,10 +336,11 @@ def test_two_nodes_each_play_seeds_and_a_lost_node_stops_the_run():
         assert sorted(missing + [r["seed"] for r in seen]) == seeds  # what finished stands
         assert f"[{', '.join(map(str, missing))}]" in str(info.value)
 
-        c.add_node(num_cpus=1)
-        c.wait_for_nodes()
-        rerun = run_episodes(TASK, SeedScriptedPolicy(), missing, workers=2, max_keyframes=1,
-                             backend="ray")  # fmt: skip
+        # the rerun, on the node that is left: one actor plays every missing seed
+        left = []
+        rerun = run_episodes(TASK, SeedScriptedPolicy(), missing, max_keyframes=1, backend="ray",
+                             on_episode=lambda r: left.append(_raylet_of(r["worker_pid"])))  # fmt: skip
+        assert set(left) == {raylet_of_node[0]}
         assert sorted(r["seed"] for r in seen + rerun) == seeds  # every seed once
         for r in seen + rerun:  # the scripted policy's outcome, wherever it ran: stay put
             assert (r["success"], r["keyframes"], r["truncated"]) == (False, 1, True)

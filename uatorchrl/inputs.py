@@ -59,12 +59,16 @@ def read_temperature_file(
         ) from err
 
 
-def read_selector_file(path: str | os.PathLike, key: str = "selector_file") -> dict[str, Any]:
+def read_selector_file(
+    path: str | os.PathLike, key: str = "selector_file", need: str = "chosen"
+) -> dict[str, Any]:
     """The selector file at ``path`` (``uatorchrl sweep``'s ``selector.json``), checked to hold
-    a ``"chosen"`` selector with a ``"selection"`` method.
+    what the reader needs: a ``"chosen"`` selector with a ``"selection"`` method
+    (``need="chosen"``: what ``evaluate`` deploys) or a non-empty ``"candidates"`` list
+    (``need="candidates"``: what the online check ranks).
 
     Raises:
-        ConfigError: no such file, not JSON, not an object, no ``chosen`` selector.
+        ConfigError: no such file, not JSON, not an object, without what is needed.
     """
     path = Path(path)
     if not path.is_file():
@@ -80,6 +84,14 @@ def read_selector_file(path: str | os.PathLike, key: str = "selector_file") -> d
             f"{key}={path} is not a selector file: it holds a JSON {type(doc).__name__}, not an "
             f"object with a 'chosen' selector; {_SWEEP_FIX}"
         )
+    if need == "candidates":
+        rows = doc.get("candidates")
+        if not isinstance(rows, list) or not rows or not all(isinstance(r, dict) for r in rows):
+            raise ConfigError(
+                f"{key}={path} is not a selector file: no 'candidates' list of scored "
+                f"selectors; {_SWEEP_FIX}"
+            )
+        return doc
     chosen = doc.get("chosen")
     if not isinstance(chosen, dict) or "selection" not in chosen:
         raise ConfigError(

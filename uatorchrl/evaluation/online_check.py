@@ -193,7 +193,7 @@ def online_check(cfg) -> dict[str, Any]:
         raise ConfigError(f"selector file {sel_path} not found; run `uatorchrl sweep` first")
     # the check writes its winner into the selector file: not a shipped one by default
     check_writable(sel_path, "selector_file", cfg.write_shipped)
-    selector = read_selector_file(sel_path)
+    selector = read_selector_file(sel_path, need="candidates")
     cands = {f"candidate{i + 1}": c for i, c in enumerate(top_candidates(selector, cfg.top))}
     if cfg.include_released and not any(_is_released(c) for c in cands.values()):
         # a fixed candidate, whatever its offline rank (the offline proxy can rank it wrongly)
