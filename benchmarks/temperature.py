@@ -4,7 +4,7 @@ Builds over-confident, PerAct-like calibration logits (a peaked blob per sample 
 ``V^3`` grid, plus rotation / gripper / collision heads), draws every label from
 ``softmax(logits / T0)`` (so the model is over-confident by ``T0``), computes the exact optimum
 ``T*`` with an independent float64 search (``F.cross_entropy`` on a dense log-T grid, then golden
-section), then times :func:`uatorchrl.calibration.temperature_fit.fit_temperature`.
+section), then times :func:`uatorchrl.modules.temperature_fit.fit_temperature`.
 
 Run::
 
@@ -29,8 +29,8 @@ import torch
 import torch.nn.functional as F
 from _common import cpu_model  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
-from uatorchrl.calibration.temperature_fit import fit_temperature
 from uatorchrl.heads import HEADS, SUB_DISTRIBUTIONS, flatten_head
+from uatorchrl.modules.temperature_fit import fit_temperature
 
 
 def make_data(n: int, v: int, t0: float, seed: int):

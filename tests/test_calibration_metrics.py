@@ -1,4 +1,4 @@
-"""Tests of uatorchrl.calibration.metrics and .reliability against independent references.
+"""Tests of uatorchrl.metrics and .reliability against independent references.
 
 References: hand-computed values (worked out in comments), torchmetrics 1.9.0's calibration
 error, torch.nn.functional.cross_entropy, dense softmax formulas and a pure-Python binning loop.
@@ -19,7 +19,7 @@ from torchmetrics.functional.classification import (
     multiclass_calibration_error,
 )
 
-import uatorchrl.calibration.metrics as metrics_module
+import uatorchrl.metrics as metrics_module
 from uatorchrl.calibration import (
     BinStats,
     brier_score,

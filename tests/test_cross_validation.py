@@ -34,10 +34,10 @@ from uatorchrl.calibration.cross_validation import (
     fit_head_temperatures,
     is_separable,
 )
-from uatorchrl.calibration.metrics import expected_calibration_error
 from uatorchrl.config import CalibrateConfig, SweepConfig, load_config
 from uatorchrl.errors import ConfigError
 from uatorchrl.heads import flat_translation_index
+from uatorchrl.metrics import expected_calibration_error
 from uatorchrl.modules.temperature import TemperatureScaler
 
 torch.set_num_threads(1)

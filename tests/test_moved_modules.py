@@ -16,6 +16,8 @@ MOVED = [
     ("uatorchrl.evaluation.failure_report", "uatorchrl.studies.failure_report", "_fit"),
     ("uatorchrl.evaluation.move_directions", "uatorchrl.studies.move_directions", None),
     ("uatorchrl.evaluation.proxy_check", "uatorchrl.studies.proxy_check", "sweep_row"),
+    ("uatorchrl.calibration.metrics", "uatorchrl.metrics", "_nll"),
+    ("uatorchrl.calibration.temperature_fit", "uatorchrl.modules.temperature_fit", "_solve"),
 ]
 
 

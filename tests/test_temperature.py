@@ -2,7 +2,7 @@
 
 References are independent of the Newton code: a float64 grid + golden-section search over
 ``log T`` of ``F.cross_entropy`` summed over heads, the known temperature the labels were drawn
-at, and :mod:`uatorchrl.calibration.metrics` for the ECE/NLL figures.
+at, and :mod:`uatorchrl.metrics` for the ECE/NLL figures.
 """
 
 from __future__ import annotations
@@ -21,15 +21,15 @@ from tensordict.nn import InteractionType, TensorDictModule, TensorDictSequentia
 from tensordict.nn.probabilistic import interaction_type
 
 from uatorchrl.calibration import temperature_fit as tf
-from uatorchrl.calibration.metrics import calibration_report
-from uatorchrl.calibration.temperature_fit import (
+from uatorchrl.heads import HEADS, SUB_DISTRIBUTIONS, flatten_head
+from uatorchrl.metrics import calibration_report
+from uatorchrl.modules.temperature import TemperatureScaler
+from uatorchrl.modules.temperature_fit import (
     LogitCache,
     TemperatureFit,
     collect_logits,
     fit_temperature,
 )
-from uatorchrl.heads import HEADS, SUB_DISTRIBUTIONS, flatten_head
-from uatorchrl.modules.temperature import TemperatureScaler
 
 # ---------------------------------------------------------------------------------------------
 # Independent reference and data helpers

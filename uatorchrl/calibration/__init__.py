@@ -17,7 +17,16 @@ from uatorchrl.calibration.conformal_sets import (
     evaluate_conformal_sets,
     nonconformity_scores,
 )
-from uatorchrl.calibration.metrics import (
+from uatorchrl.calibration.reliability import plot_reliability_diagram
+from uatorchrl.calibration.selective import (
+    SelectiveEvaluation,
+    SelectiveThreshold,
+    evaluate_threshold,
+    learn_then_test,
+    plot_risk_coverage,
+    risk_coverage_curve,
+)
+from uatorchrl.metrics import (
     BinStats,
     CalibrationReport,
     brier_score,
@@ -29,16 +38,7 @@ from uatorchrl.calibration.metrics import (
     maximum_calibration_error,
     negative_log_likelihood,
 )
-from uatorchrl.calibration.reliability import plot_reliability_diagram
-from uatorchrl.calibration.selective import (
-    SelectiveEvaluation,
-    SelectiveThreshold,
-    evaluate_threshold,
-    learn_then_test,
-    plot_risk_coverage,
-    risk_coverage_curve,
-)
-from uatorchrl.calibration.temperature_fit import (
+from uatorchrl.modules.temperature_fit import (
     LogitCache,
     TemperatureFit,
     collect_logits,

@@ -60,15 +60,15 @@ from uatorchrl.calibration.cross_validation import (
     cross_validate,
     fit_head_temperatures,
 )
-from uatorchrl.calibration.metrics import calibration_report
 from uatorchrl.calibration.reliability import plot_reliability_diagram
-from uatorchrl.calibration.temperature_fit import TemperatureFit, fit_temperature
 from uatorchrl.checkpoint import check_tasks, load_actor
 from uatorchrl.config import CalibrateConfig
 from uatorchrl.errors import ConfigError
 from uatorchrl.heads import HEADS
 from uatorchrl.inputs import read_temperature_file
+from uatorchrl.metrics import calibration_report
 from uatorchrl.modules.temperature import TemperatureScaler
+from uatorchrl.modules.temperature_fit import TemperatureFit, fit_temperature
 from uatorchrl.shipped import check_writable
 
 __all__ = ["calibrate"]

@@ -4,7 +4,7 @@ What :mod:`uatorchrl.calibration.calibrate` fits temperatures on and
 :mod:`uatorchrl.calibration.sweep` chooses the selector on: the keyframes of the first
 ``episodes`` episodes (by seed) of ``<root>/<task>/<split>``, run through the actor without
 augmentation, with every head's logits kept in a
-:class:`~uatorchrl.calibration.temperature_fit.LogitCache` (exact at 10^6 voxels).
+:class:`~uatorchrl.modules.temperature_fit.LogitCache` (exact at 10^6 voxels).
 
 Examples:
     >>> from uatorchrl.checkpoint import load_actor  # doctest: +SKIP
@@ -18,9 +18,9 @@ from __future__ import annotations
 
 import os
 
-from uatorchrl.calibration.temperature_fit import LogitCache, collect_logits
 from uatorchrl.data.demos import first_episodes, load_demos
 from uatorchrl.heads import HEADS
+from uatorchrl.modules.temperature_fit import LogitCache, collect_logits
 from uatorchrl.modules.voxelizer import Voxelizer
 from uatorchrl.training import labelled_batches
 

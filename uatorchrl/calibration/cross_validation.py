@@ -7,8 +7,8 @@ resamples *episodes*, never keyframes:
 
 * :func:`cross_validated_nll` -- k-fold over episodes (folds ``episodes[i::k]`` of the sorted
   episode ids, as :mod:`uatorchrl.calibration.sweep` does): fit ``T`` on the other folds with
-  :func:`~uatorchrl.calibration.temperature_fit.fit_temperature`, score the held-out fold's NLL
-  (same definitions as :func:`~uatorchrl.calibration.metrics.calibration_report`: per head the
+  :func:`~uatorchrl.modules.temperature_fit.fit_temperature`, score the held-out fold's NLL
+  (same definitions as :func:`~uatorchrl.metrics.calibration_report`: per head the
   mean over keyframes of its cross-entropy, rotation the sum of its 3 axes; joint = the sum of
   the heads). Shared ``T``, per-head ``T`` and ``T = 1`` are all scored on the same folds by
   :func:`cross_validate`.
@@ -46,13 +46,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from uatorchrl.calibration.metrics import (
+from uatorchrl.heads import select_heads
+from uatorchrl.metrics import (
     calibration_bins,
     head_confidence_correct,
     negative_log_likelihood,
 )
-from uatorchrl.calibration.temperature_fit import _T_BOUNDS, TemperatureFit, fit_temperature
-from uatorchrl.heads import select_heads
+from uatorchrl.modules.temperature_fit import _T_BOUNDS, TemperatureFit, fit_temperature
 
 __all__ = [
     "MODES",
@@ -180,7 +180,7 @@ class HeadTemperatures:
             ``T`` is itself at the lower bound.
         accuracy: ``{head: accuracy}`` on the fitting set, for the heads whose ``T`` reached the
             bound (the others are not needed and not computed).
-        shared_fit: the shared :class:`~uatorchrl.calibration.temperature_fit.TemperatureFit`.
+        shared_fit: the shared :class:`~uatorchrl.modules.temperature_fit.TemperatureFit`.
         head_fits: ``{head: TemperatureFit}`` of the per-head fits.
     """
 
@@ -236,7 +236,7 @@ def fit_head_temperatures(
         A :class:`HeadTemperatures`.
 
     Raises:
-        ValueError: as :func:`~uatorchrl.calibration.temperature_fit.fit_temperature`.
+        ValueError: as :func:`~uatorchrl.modules.temperature_fit.fit_temperature`.
 
     Examples:
         >>> import torch
@@ -310,7 +310,7 @@ def cross_validate(
 
     Per fold (:func:`episode_folds`), the temperatures are fitted on the other folds' keyframes
     and the held-out keyframes' NLL is computed per head (as
-    :func:`~uatorchrl.calibration.metrics.calibration_report`). Every keyframe is held out
+    :func:`~uatorchrl.metrics.calibration_report`). Every keyframe is held out
     exactly once, and the result is the mean over all keyframes of their held-out NLL (i.e. the
     fold means weighted by fold size). Per-head mode uses :func:`fit_head_temperatures`'
     ``treated`` temperatures (separable heads get the fold's shared ``T``). The fits' warnings
@@ -330,7 +330,7 @@ def cross_validate(
 
     Raises:
         ValueError: unknown modes, bad folds / episode ids (see :func:`episode_folds`), or any
-            error of :func:`~uatorchrl.calibration.temperature_fit.fit_temperature`.
+            error of :func:`~uatorchrl.modules.temperature_fit.fit_temperature`.
 
     Examples:
         >>> import torch
@@ -404,7 +404,7 @@ def cross_validated_nll(
 
     Args:
         logits: head -> raw logits ``[N, ...]`` of the calibration set (e.g. a
-            :class:`~uatorchrl.calibration.temperature_fit.LogitCache`'s ``logits``).
+            :class:`~uatorchrl.modules.temperature_fit.LogitCache`'s ``logits``).
         target: head -> labels.
         episode_of: ``[N]`` episode id of each keyframe (``kf["episode_seed"].flatten()``).
         folds: folds wanted, at least 2 (fewer episodes: one fold per episode).
@@ -458,7 +458,7 @@ def bootstrap_ece(
     (sorted ids; ``numpy.random.default_rng(seed).integers(0, E, size=(n_boot, E))``) and takes
     *all* keyframes of each drawn episode, so the within-episode correlation of the keyframes
     is kept. The ECE of a resample uses the full sample's bins (equal-width, right-closed, as
-    :func:`~uatorchrl.calibration.metrics.calibration_bins`): ``sum_b |correct_b -
+    :func:`~uatorchrl.metrics.calibration_bins`): ``sum_b |correct_b -
     confidence_b| / n`` with per-bin sums over the drawn keyframes. Vectorised: per-episode bin
     sums times a ``[n_boot, E]`` count matrix.
 
@@ -481,7 +481,7 @@ def bootstrap_ece(
 
     Raises:
         ValueError: ``n_boot < 1``, a non-positive temperature, mismatched episode ids, or as
-            :func:`~uatorchrl.calibration.metrics.calibration_bins`.
+            :func:`~uatorchrl.metrics.calibration_bins`.
 
     Examples:
         >>> import torch

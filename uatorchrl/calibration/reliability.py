@@ -6,7 +6,7 @@ pyplot's global state or the user's backend choice.
 Examples:
     >>> import tempfile, torch
     >>> from pathlib import Path
-    >>> from uatorchrl.calibration.metrics import calibration_bins
+    >>> from uatorchrl.metrics import calibration_bins
     >>> stats = calibration_bins(torch.tensor([0.3, 0.9, 0.95]), torch.tensor([False, True, True]), n_bins=10)
     >>> with tempfile.TemporaryDirectory() as d:
     ...     out = plot_reliability_diagram(stats, None, Path(d) / "diagram.png", title="open_drawer")
@@ -20,7 +20,7 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
-from uatorchrl.calibration.metrics import BinStats
+from uatorchrl.metrics import BinStats
 
 __all__ = ["plot_reliability_diagram"]
 
@@ -57,7 +57,7 @@ def plot_reliability_diagram(
     Examples:
         >>> import tempfile, torch
         >>> from pathlib import Path
-        >>> from uatorchrl.calibration.metrics import calibration_bins
+        >>> from uatorchrl.metrics import calibration_bins
         >>> conf, ok = torch.tensor([0.55, 0.95, 0.97]), torch.tensor([True, False, True])
         >>> raw, cal = calibration_bins(conf, ok, n_bins=10), calibration_bins(conf * 0.7, ok, n_bins=10)
         >>> with tempfile.TemporaryDirectory() as d:

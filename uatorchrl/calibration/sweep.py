@@ -44,13 +44,13 @@ import torch
 
 from uatorchrl.calibration.calibration_set import calibration_set
 from uatorchrl.calibration.cross_validation import MODES, SEPARABLE_T, is_separable
-from uatorchrl.calibration.metrics import head_confidence_correct
-from uatorchrl.calibration.temperature_fit import fit_temperature
 from uatorchrl.checkpoint import check_tasks, load_actor
 from uatorchrl.config import SweepConfig
 from uatorchrl.errors import ConfigError
 from uatorchrl.heads import unflatten_translation_index
+from uatorchrl.metrics import head_confidence_correct
 from uatorchrl.modules.selector import select_voxel
+from uatorchrl.modules.temperature_fit import fit_temperature
 from uatorchrl.shipped import check_writable
 
 __all__ = ["candidates", "choose", "hits", "sweep"]

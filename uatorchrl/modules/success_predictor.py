@@ -71,7 +71,7 @@ from tensordict.utils import NestedKey, unravel_key
 from uatorchrl.heads import HEADS, check_head
 
 if TYPE_CHECKING:  # imported lazily at run time: the module does not need the calibration code
-    from uatorchrl.calibration.metrics import BinStats
+    from uatorchrl.metrics import BinStats
 
 __all__ = [
     "EPISODE_KEYS",
@@ -837,7 +837,7 @@ def auroc(
 def success_reliability(p_success: Any, success: Any, n_bins: int = 10) -> BinStats:
     """Reliability bins and ECE of predicted P(success) against outcomes.
 
-    :func:`~uatorchrl.calibration.metrics.calibration_bins` with ``confidence = P(success)`` and
+    :func:`~uatorchrl.metrics.calibration_bins` with ``confidence = P(success)`` and
     ``correct = success`` (equal-width, right-closed bins): per bin, the mean predicted
     probability against the observed success rate; draw it with
     :func:`~uatorchrl.calibration.reliability.plot_reliability_diagram`.
@@ -847,7 +847,7 @@ def success_reliability(p_success: Any, success: Any, n_bins: int = 10) -> BinSt
         >>> round(stats.ece, 4)  # bin (0, 0.2]: 0.5 vs 0.2; bin (0.8, 1]: 1 vs 0.9
         0.2
     """
-    from uatorchrl.calibration.metrics import calibration_bins
+    from uatorchrl.metrics import calibration_bins
 
     p = torch.as_tensor(np.asarray(p_success, dtype=np.float64))
     y = torch.as_tensor(np.asarray(success).astype(bool))

@@ -1,7 +1,7 @@
 """Per-task temperature scaling of a voxel actor's logits, as a TensorDict module.
 
 The paper calibrates a pre-trained, task-conditioned policy for each target task separately:
-``T`` is fitted on that task's calibration demos (:func:`~uatorchrl.calibration.temperature_fit.fit_temperature`)
+``T`` is fitted on that task's calibration demos (:func:`~uatorchrl.modules.temperature_fit.fit_temperature`)
 and the deployed probabilities are ``softmax(logits / T)``. :class:`TemperatureScaler` holds one
 temperature per task (shared by all heads, as in the paper, or one per head) and divides each
 head's *raw* logits by the temperature of the task named in ``tensordict["task"]`` -- once:
@@ -38,7 +38,7 @@ from uatorchrl.fileformat import read_format_file
 from uatorchrl.heads import HEADS, LOGITS_KEY, SCALED_LOGITS_KEY, TASK_KEY, check_head
 
 if TYPE_CHECKING:  # imported lazily at run time: calibration imports stay optional here
-    from uatorchrl.calibration.temperature_fit import TemperatureFit
+    from uatorchrl.modules.temperature_fit import TemperatureFit
 
 __all__ = ["TemperatureScaler"]
 
@@ -302,11 +302,11 @@ class TemperatureScaler(TensorDictModuleBase):
             task: the task name.
             logits: head -> raw logits of the task's calibration set.
             target: head -> labels.
-            **kwargs: passed to :func:`~uatorchrl.calibration.temperature_fit.fit_temperature`
+            **kwargs: passed to :func:`~uatorchrl.modules.temperature_fit.fit_temperature`
                 (``rtol``, ``max_iter``, ``n_bins``, ``compute_ece``, ...).
 
         Returns:
-            The :class:`~uatorchrl.calibration.temperature_fit.TemperatureFit`.
+            The :class:`~uatorchrl.modules.temperature_fit.TemperatureFit`.
 
         Raises:
             ValueError: a head of this scaler is missing in per-head mode, no head of this
@@ -322,7 +322,7 @@ class TemperatureScaler(TensorDictModuleBase):
             >>> abs(scaler.temperature("push") - report.temperature) < 1e-12, report.converged
             (True, True)
         """
-        from uatorchrl.calibration.temperature_fit import fit_temperature
+        from uatorchrl.modules.temperature_fit import fit_temperature
 
         if "per_head" in kwargs or "heads" in kwargs:
             raise ValueError(
@@ -366,11 +366,11 @@ class TemperatureScaler(TensorDictModuleBase):
             model: TensorDict module writing ``("logits", head)`` for this scaler's heads.
             demos: TensorDicts with the model inputs and ``("target", head)`` labels.
             device, dtype, translation_dtype: see
-                :func:`~uatorchrl.calibration.temperature_fit.collect_logits`.
-            **kwargs: passed to :func:`~uatorchrl.calibration.temperature_fit.fit_temperature`.
+                :func:`~uatorchrl.modules.temperature_fit.collect_logits`.
+            **kwargs: passed to :func:`~uatorchrl.modules.temperature_fit.fit_temperature`.
 
         Returns:
-            The :class:`~uatorchrl.calibration.temperature_fit.TemperatureFit`.
+            The :class:`~uatorchrl.modules.temperature_fit.TemperatureFit`.
 
         Examples:
             >>> import torch
@@ -391,7 +391,7 @@ class TemperatureScaler(TensorDictModuleBase):
             >>> scaler.tasks, report.n_samples, report.converged, round(scaler.temperature("push"))
             (('push',), 4000, True, 2)
         """
-        from uatorchrl.calibration.temperature_fit import collect_logits
+        from uatorchrl.modules.temperature_fit import collect_logits
 
         cache = collect_logits(
             model,

@@ -229,7 +229,7 @@ def labelled_batches(
     keyframes: TensorDictBase, voxelizer, cfg, size: int = 8
 ) -> Iterator[TensorDict]:
     """Un-augmented actor inputs with ``("target", head)`` labels, ``size`` keyframes at a time
-    (what :func:`~uatorchrl.calibration.temperature_fit.collect_logits` reads)."""
+    (what :func:`~uatorchrl.modules.temperature_fit.collect_logits` reads)."""
     for i in range(0, keyframes.batch_size[0], size):
         td, labels = prepare_batch(keyframes[i : i + size], voxelizer, cfg, augment=False)
         td["target"] = TensorDict(labels, batch_size=td.batch_size)
