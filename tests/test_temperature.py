@@ -20,9 +20,9 @@ from tensordict import NonTensorStack, TensorDict
 from tensordict.nn import InteractionType, TensorDictModule, TensorDictSequential
 from tensordict.nn.probabilistic import interaction_type
 
-from uatorchrl.calibration import temperature_fit as tf
 from uatorchrl.heads import HEADS, SUB_DISTRIBUTIONS, flatten_head
 from uatorchrl.metrics import calibration_report
+from uatorchrl.modules import temperature_fit as tf
 from uatorchrl.modules.temperature import TemperatureScaler
 from uatorchrl.modules.temperature_fit import (
     LogitCache,
