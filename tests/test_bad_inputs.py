@@ -109,3 +109,33 @@ def test_the_shipped_selector_files_read(policy):
     for f in files:
         assert read_selector_file(f)["chosen"]["selection"]
         json.loads(f.read_text())
+
+
+# (command, the bad value, a word the error must hold): values that used to end in a traceback
+# or run anyway; the rest of each command's arguments are good
+BAD_VALUES = [
+    ("calibrate", "threads=-1", "threads must be >= 0"),
+    ("evaluate", "threads=-2", "threads must be >= 0"),
+    ("evaluate", "collector.workers=0", "collector.workers must be >= 1"),
+    ("tune", "workers=0", "workers must be >= 1"),
+    ("study", "arms=[]", "arms is empty"),
+    ("demos", "episodes=0", "episodes must be >= 1"),
+]
+
+
+@pytest.mark.parametrize("command, value, names", BAD_VALUES, ids=[v for _, v, _ in BAD_VALUES])
+def test_a_bad_value_is_one_error_line(policy, tmp_path, capsys, command, value, names):
+    ckpt, temps, _ = policy
+    base = {
+        "calibrate": [f"checkpoint={ckpt}"],
+        "evaluate": [f"checkpoint={ckpt}", f"temperatures={temps}", "selector_file=null",
+                     "tasks=[PickCube-v1]", "episodes=1", "progress=false"],
+        "tune": [f"checkpoint={ckpt}", f"temperatures={temps}", "tasks=[PickCube-v1]"],
+        "study": [],
+        "demos": ["tasks=[PickCube-v1]", "progress=false"],
+    }[command]  # fmt: skip
+    out = tmp_path / ("out.json" if command == "study" else "out")
+    capsys.readouterr()
+    assert run(command, [*base, f"out={out}", value]) == 2, value
+    err = [ln for ln in capsys.readouterr().err.strip().splitlines() if ln.strip()]
+    assert len(err) == 1 and err[0].startswith("error: ") and names in err[0], err

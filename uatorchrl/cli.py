@@ -65,6 +65,8 @@ def run_demos(cfg: DemosConfig) -> None:
     from uatorchrl.envs.variations import resolve_variation
 
     torch.set_num_threads(1)  # torch's threads compete with the software renderer
+    if cfg.episodes < 1:
+        raise ConfigError(f"episodes must be >= 1 (demos per task), got {cfg.episodes}")
     ref = cfg.reference_manifest
     try:  # an unknown preset or a bad magnitude fails before any episode
         variation = resolve_variation(cfg.variation)

@@ -778,9 +778,30 @@ def load_config(
     except OmegaConfBaseException as err:
         key = _key_of(err)
         raise ConfigError(f"config key {key!r} is required: set {key}=...") from None
+    _check_counts(obj)
     explicit = sorted(item.split("=", 1)[0].strip() for item in overrides)
     object.__setattr__(obj, "_overrides", explicit)
     return obj
+
+
+# keys that count something and can never be negative, wherever a schema has them
+_COUNTS = {"threads": "torch threads (0 or null: torch's default)", "workers": "worker processes"}
+
+
+def _check_counts(obj: Any, prefix: str = "") -> None:
+    """A negative ``threads`` or a ``workers`` below 1 is a config error naming the key (before,
+    torch or the collector raised deep inside the run)."""
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value):
+            _check_counts(value, f"{prefix}{f.name}.")
+        elif f.name in _COUNTS and isinstance(value, int) and not isinstance(value, bool):
+            low = 0 if f.name == "threads" else 1
+            if value < low:
+                raise ConfigError(
+                    f"{prefix}{f.name} must be >= {low} ({_COUNTS[f.name]}), got {value}: set "
+                    f"{prefix}{f.name}=N"
+                )
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:

@@ -284,6 +284,10 @@ def study_document(
         ConfigError: a missing folder or strategy, arms of different checkpoints or splits, a
             comparison of an unknown arm.
     """
+    if not arms:
+        raise ConfigError(
+            "arms is empty: give arms=[<name>=<evaluation folder>[:<strategy>], ...], two or more"
+        )
     loaded, runs = {}, {}
     for name, (folder, strategy) in arms.items():
         loaded[name], runs[name] = load_arm(folder, strategy)
