@@ -120,6 +120,13 @@ BAD_VALUES = [
     ("tune", "workers=0", "workers must be >= 1"),
     ("study", "arms=[]", "arms is empty"),
     ("demos", "episodes=0", "episodes must be >= 1"),
+    # a key the run would not read: it used to run the defaults silently
+    ("evaluate", "selector.beta=0.5", "selector.beta is not read by selector.method=exact"),
+    ("evaluate", "selector.method=region selector.tau=2", "selector.tau is not read"),
+    ("evaluate", "selector.connectivity=26", "set selector.method to region"),
+    ("evaluate", "strategies=[greedy] selector.tau=2", "deploy no selector"),
+    ("evaluate", "variation.magnitude=2", "no preset is set"),
+    ("demos", "variation.magnitude=2", "no preset is set"),
 ]
 
 
@@ -136,6 +143,30 @@ def test_a_bad_value_is_one_error_line(policy, tmp_path, capsys, command, value,
     }[command]  # fmt: skip
     out = tmp_path / ("out.json" if command == "study" else "out")
     capsys.readouterr()
-    assert run(command, [*base, f"out={out}", value]) == 2, value
+    assert run(command, [*base, f"out={out}", *value.split()]) == 2, value
     err = [ln for ln in capsys.readouterr().err.strip().splitlines() if ln.strip()]
     assert len(err) == 1 and err[0].startswith("error: ") and names in err[0], err
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["selector.method=restricted", "selector.beta=0.5"],
+        ["selector.method=level", "selector.beta=0.5", "selector.tau=2"],
+        ["selector.method=region", "selector.connectivity=26"],
+        ["selector.method=sparse", "selector.search_step=2", "selector.tau_cm=7.3"],
+        ["strategies=[greedy]", "selector.method=exact"],
+        ["variation.preset=distractors", "variation.magnitude=2"],
+    ],
+)
+def test_the_keys_a_run_reads_are_accepted(policy, overrides):
+    # the checks above refuse only what would be ignored
+    from uatorchrl.config import EvaluateConfig, load_config
+    from uatorchrl.evaluation.evaluate import resolve
+
+    ckpt, temps, _ = policy
+    base = [f"checkpoint={ckpt}", f"temperatures={temps}", "selector_file=null",
+            "tasks=[PickCube-v1]"]  # fmt: skip
+    run_cfg = resolve(load_config(EvaluateConfig, None, [*base, *overrides]))
+    method = next((o.split("=")[1] for o in overrides if o.startswith("selector.method")), None)
+    assert method is None or run_cfg["selection"] == method

@@ -234,7 +234,7 @@ def test_selector_file_and_explicit_overrides(tiny_checkpoint, tmp_path):
     sel.write_text(
         json.dumps({"chosen": {"tau": 2.0, "distance": "squared", "selection": "exact"}})
     )
-    base = [f"checkpoint={tiny_checkpoint}", f"selector_file={sel}", "strategies=[greedy]"]
+    base = [f"checkpoint={tiny_checkpoint}", f"selector_file={sel}", "strategies=[ua-uncalibrated]"]
 
     def resolved(overrides):
         return resolve(load_config(EvaluateConfig, None, overrides))

@@ -780,6 +780,7 @@ def load_config(
         raise ConfigError(f"config key {key!r} is required: set {key}=...") from None
     _check_counts(obj)
     explicit = sorted(item.split("=", 1)[0].strip() for item in overrides)
+    _check_magnitude(obj, explicit)
     object.__setattr__(obj, "_overrides", explicit)
     return obj
 
@@ -802,6 +803,18 @@ def _check_counts(obj: Any, prefix: str = "") -> None:
                     f"{prefix}{f.name} must be >= {low} ({_COUNTS[f.name]}), got {value}: set "
                     f"{prefix}{f.name}=N"
                 )
+
+
+def _check_magnitude(obj: Any, explicit: Sequence[str]) -> None:
+    """``variation.magnitude`` set on the command line without a preset would scale nothing: the
+    run would be the unvaried env while its command line says otherwise."""
+    variation = getattr(obj, "variation", None)
+    if "variation.magnitude" in explicit and variation is not None and variation.preset is None:
+        raise ConfigError(
+            f"variation.magnitude={variation.magnitude} scales a preset, but no preset is set: "
+            "add variation.preset=<distractors, camera_shift, stale_calibration or depth_noise>, "
+            "or drop variation.magnitude"
+        )
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:

@@ -124,6 +124,43 @@ def _selector_kwargs(tau: float, search_size: float | None, extra: dict[str, Any
     return {**kwargs, **extra}
 
 
+SELECTOR_KEYS_USED = {
+    "exact": ("tau", "distance", "tau_cm"),
+    "restricted": ("tau", "distance", "tau_cm", "beta"),
+    "level": ("tau", "distance", "tau_cm", "beta"),
+    "region": ("region_threshold", "connectivity"),
+    "sparse": ("tau", "distance", "tau_cm", "search_size", "search_size_cm", *SPARSE_DEFAULTS),
+}
+"""The ``selector.*`` keys each method reads (``method`` aside); the rest it ignores."""
+
+
+def _check_used(selector: dict[str, Any], explicit: set[str], strategies: list[str]) -> None:
+    """A ``selector.<key>`` set on the command line that the run would not read is a config
+    error: ``selector.beta=0.5`` with ``method=exact``, or any selector key when every strategy
+    is greedy, would otherwise run the defaults while the command line says otherwise."""
+    from uatorchrl.strategies import base_strategy
+
+    given = sorted(k.removeprefix("selector.") for k in explicit if k.startswith("selector."))
+    given = [k for k in given if k != "method"]
+    if not given:
+        return
+    if all(base_strategy(s) == "greedy" for s in strategies):
+        raise ConfigError(
+            f"selector.{given[0]} is set, but strategies={strategies} deploy no selector (greedy "
+            "is the argmax): add ua-calibrated or ua-uncalibrated to strategies, or drop "
+            f"selector.{given[0]}"
+        )
+    method = selector["method"]
+    unused = [k for k in given if k not in SELECTOR_KEYS_USED.get(method, given)]
+    if unused:
+        users = sorted(m for m, keys in SELECTOR_KEYS_USED.items() if unused[0] in keys)
+        raise ConfigError(
+            f"selector.{unused[0]} is not read by selector.method={method} (it reads "
+            f"{', '.join(SELECTOR_KEYS_USED[method])}): set selector.method to "
+            f"{' or '.join(users)}, or drop selector.{unused[0]}"
+        )
+
+
 def _check_selector(selector: dict[str, Any]) -> None:
     """Build the selector the run would deploy once, before any episode, so that a bad
     ``selector.*`` value (``tau=-1``, an unknown distance) ends as a config error naming it."""
@@ -259,6 +296,7 @@ def resolve(cfg: EvaluateConfig) -> dict[str, Any]:
             f"{selector['method']!r}"
         )
     _check_selector(selector)
+    _check_used(selector, explicit, strategies)
     temps = cfg.temperatures or str(ckpt_path.parent / "calibration" / "temperatures.json")
     temps_sha = None
     # the calibrated signals of the keyframe log, for every strategy, when the file covers the
