@@ -199,6 +199,12 @@ def _check_positive(name: str, value: Any) -> None:
 def resolve(cfg: EvaluateConfig) -> dict[str, Any]:
     """Check a config against the checkpoint, the task registry and the temperature file.
 
+    Every check runs before any episode, in the order below, so a bad run ends in one error
+    naming its key: the tasks (:func:`_resolve_tasks`), the strategies and seeds, the collector
+    and the env (:func:`_check_collector`), the selector (:func:`_resolve_selector`), the
+    temperatures (:func:`_resolve_temperatures`) and the help request
+    (:func:`resolve_abstain`).
+
     Returns:
         The run's settings as a flat dict: the config's values, the tasks, the selector (with a
         selector file's choice applied unless a ``selector.*`` key was set on the command line),
@@ -211,18 +217,9 @@ def resolve(cfg: EvaluateConfig) -> dict[str, Any]:
             selector file, bad numbers.
         uatorchrl.checkpoint.CheckpointError: a missing, corrupt or mismatched checkpoint.
     """
-    from uatorchrl.modules import TemperatureScaler
     from uatorchrl.policy import STRATEGIES, base_strategy
 
-    ckpt_path = Path(cfg.checkpoint)
-    ckpt = read_checkpoint(ckpt_path)
-    trained = list(ckpt.get("tasks", []))
-    tasks = list(cfg.tasks or trained)
-    known = set(task_names())
-    bad = [t for t in tasks if t not in known]
-    if bad:
-        raise ConfigError(f"unknown task(s) {bad}; the tasks are {sorted(known)}")
-    check_tasks(trained, tasks, ckpt_path)
+    ckpt_path, tasks = _resolve_tasks(cfg)
     strategies = list(cfg.strategies)
     bad = [s for s in strategies if s not in STRATEGIES]
     if bad or not strategies:
@@ -234,109 +231,12 @@ def resolve(cfg: EvaluateConfig) -> dict[str, Any]:
     except ValueError as exc:
         raise ConfigError(str(exc)) from exc
     _check_positive("episodes", cfg.episodes)
-    _check_positive("collector.workers", cfg.collector.workers)
-    limit = cfg.collector.episode_timeout_s
-    if limit is not None and not limit > 0:
-        raise ConfigError(
-            f"collector.episode_timeout_s must be > 0 seconds or null (no limit), got {limit!r}"
-        )
-    mk = cfg.collector.max_keyframes
-    if mk is not None and mk < 1:
-        raise ConfigError(f"collector.max_keyframes must be >= 1 or null, got {mk!r}")
-    mk_tasks = check_keyframe_cuts(
-        dict(cfg.collector.max_keyframes_per_task), "collector.max_keyframes_per_task"
-    )
-    if cfg.collector.backend not in ("local", "ray"):
-        raise ConfigError(f"collector.backend must be local or ray, got {cfg.collector.backend!r}")
-    if cfg.cameras != "default":
-        raise ConfigError(f"cameras must be 'default', got {cfg.cameras!r}")
-    from uatorchrl.envs.variations import resolve_variation
-
-    try:  # an unknown preset fails before any episode
-        variation = resolve_variation(cfg.variation)
-    except (KeyError, ValueError, TypeError) as err:
-        raise ConfigError(f"variation: {err.args[0] if err.args else err}") from err
-    if cfg.logger is not None:
-        check_logger(cfg.logger)  # a missing package fails before hours of episodes
-    if cfg.video < 0:
-        raise ConfigError(f"video must be >= 0 (episodes per task and strategy), got {cfg.video}")
-    if cfg.collector.branching:
-        if cfg.collector.lockstep:
-            raise ConfigError(
-                "collector.branching and collector.lockstep both share episodes between "
-                "strategies: set only one (branching keeps the shared prefix, so it is faster)"
-            )
-        if cfg.collector.backend != "local":
-            raise ConfigError(
-                "collector.branching runs its worker pool on this machine: set "
-                "collector.backend=local, or collector.branching=false to run on Ray"
-            )
-        if cfg.video:
-            raise ConfigError(
-                "collector.branching films no episode (a branch replays its start in another "
-                "episode): set video=0, or collector.branching=false to film"
-            )
-    selector = dataclasses.asdict(cfg.selector)
+    mk, mk_tasks, variation = _check_collector(cfg)
     explicit = set(getattr(cfg, "_overrides", ()))
-    temperature_mode = None  # what the selector file's winner was chosen with (shared/per_head)
-    profile = _resolve_profile(cfg, tasks, explicit) if cfg.profile else None
-    if cfg.selector_file and profile is None:
-        chosen = read_selector_file(cfg.selector_file)["chosen"]
-        temperature_mode = chosen.get("temperature_mode")
-        for file_key, key in _SELECTOR_FILE_KEYS.items():
-            if (
-                file_key in chosen
-                and f"selector.{key}" not in explicit
-                and "selector" not in explicit
-            ):
-                selector[key] = chosen[file_key]
-    if selector["method"] not in SELECTION_METHODS:
-        raise ConfigError(
-            f"selector.method must be one of {', '.join(SELECTION_METHODS)}, got "
-            f"{selector['method']!r}"
-        )
-    _check_selector(selector)
-    _check_used(selector, explicit, strategies)
-    temps = cfg.temperatures or str(ckpt_path.parent / "calibration" / "temperatures.json")
-    temps_sha = None
-    # the calibrated signals of the keyframe log, for every strategy, when the file covers the
-    # tasks (they change no action, so no greedy fingerprint depends on them)
-    signal_sha = None
-    if Path(temps).is_file():
-        try:
-            if all(t in TemperatureScaler.load(temps).tasks for t in tasks):
-                signal_sha = sha256_file(temps)
-        except (ValueError, KeyError, json.JSONDecodeError):
-            signal_sha = None  # unreadable here; ua-calibrated (if asked) reports it below
-    if "ua-calibrated" in {base_strategy(s) for s in strategies}:
-        if not Path(temps).is_file():
-            raise ConfigError(
-                f"temperature file {temps} not found (needed by ua-calibrated); run "
-                f"`uatorchrl calibrate checkpoint={ckpt_path}` or set temperatures=<file>"
-            )
-        scaler = read_temperature_file(temps, fix=f"`uatorchrl calibrate checkpoint={ckpt_path}`")
-        missing = [t for t in tasks if t not in scaler.tasks]
-        if missing:
-            raise ConfigError(
-                f"{temps} has no temperature for {missing}; calibrate them with `uatorchrl "
-                f"calibrate checkpoint={ckpt_path} tasks=[{','.join(missing)}]`"
-            )
-        have = "per_head" if scaler.per_head else "shared"
-        if profile is not None:
-            try:
-                profile.check_temperatures(scaler.per_head)
-            except ValueError as err:
-                raise ConfigError(f"profile={cfg.profile}: {err}") from err
-        if temperature_mode is not None and temperature_mode != have:
-            # the sweep and the online check chose the selector with these temperatures: the
-            # other kind would deploy a setting nobody chose
-            raise ConfigError(
-                f"{cfg.selector_file} chose its selector with {temperature_mode} temperatures "
-                f"(chosen.temperature_mode), but {temps} holds {have} ones: set temperatures=<the "
-                f"file of `uatorchrl calibrate checkpoint={ckpt_path}"
-                f"{' per_head=true' if temperature_mode == 'per_head' else ''}`>"
-            )
-        temps_sha = sha256_file(temps)
+    selector, temperature_mode, profile = _resolve_selector(cfg, tasks, strategies, explicit)
+    temps, temps_sha, signal_sha = _resolve_temperatures(
+        cfg, ckpt_path, tasks, strategies, profile, temperature_mode
+    )
     abstain = None
     if any(s != base_strategy(s) for s in strategies):
         abstain = resolve_abstain(cfg.abstain)
@@ -398,6 +298,144 @@ def resolve(cfg: EvaluateConfig) -> dict[str, Any]:
         "logger": cfg.logger,
         "progress": cfg.progress,
     }
+
+
+def _resolve_tasks(cfg: EvaluateConfig) -> tuple[Path, list[str]]:
+    """The checkpoint's path and the run's tasks: known to the registry, trained on."""
+    ckpt_path = Path(cfg.checkpoint)
+    ckpt = read_checkpoint(ckpt_path)
+    trained = list(ckpt.get("tasks", []))
+    tasks = list(cfg.tasks or trained)
+    known = set(task_names())
+    bad = [t for t in tasks if t not in known]
+    if bad:
+        raise ConfigError(f"unknown task(s) {bad}; the tasks are {sorted(known)}")
+    check_tasks(trained, tasks, ckpt_path)
+    return ckpt_path, tasks
+
+
+def _check_collector(cfg: EvaluateConfig):
+    """The collector's and the env's settings, checked: returns the keyframe cut, the per-task
+    cuts and the deployment variation (``None``: the nominal env)."""
+    _check_positive("collector.workers", cfg.collector.workers)
+    limit = cfg.collector.episode_timeout_s
+    if limit is not None and not limit > 0:
+        raise ConfigError(
+            f"collector.episode_timeout_s must be > 0 seconds or null (no limit), got {limit!r}"
+        )
+    mk = cfg.collector.max_keyframes
+    if mk is not None and mk < 1:
+        raise ConfigError(f"collector.max_keyframes must be >= 1 or null, got {mk!r}")
+    mk_tasks = check_keyframe_cuts(
+        dict(cfg.collector.max_keyframes_per_task), "collector.max_keyframes_per_task"
+    )
+    if cfg.collector.backend not in ("local", "ray"):
+        raise ConfigError(f"collector.backend must be local or ray, got {cfg.collector.backend!r}")
+    if cfg.cameras != "default":
+        raise ConfigError(f"cameras must be 'default', got {cfg.cameras!r}")
+    from uatorchrl.envs.variations import resolve_variation
+
+    try:  # an unknown preset fails before any episode
+        variation = resolve_variation(cfg.variation)
+    except (KeyError, ValueError, TypeError) as err:
+        raise ConfigError(f"variation: {err.args[0] if err.args else err}") from err
+    if cfg.logger is not None:
+        check_logger(cfg.logger)  # a missing package fails before hours of episodes
+    if cfg.video < 0:
+        raise ConfigError(f"video must be >= 0 (episodes per task and strategy), got {cfg.video}")
+    if cfg.collector.branching:
+        if cfg.collector.lockstep:
+            raise ConfigError(
+                "collector.branching and collector.lockstep both share episodes between "
+                "strategies: set only one (branching keeps the shared prefix, so it is faster)"
+            )
+        if cfg.collector.backend != "local":
+            raise ConfigError(
+                "collector.branching runs its worker pool on this machine: set "
+                "collector.backend=local, or collector.branching=false to run on Ray"
+            )
+        if cfg.video:
+            raise ConfigError(
+                "collector.branching films no episode (a branch replays its start in another "
+                "episode): set video=0, or collector.branching=false to film"
+            )
+    return mk, mk_tasks, variation
+
+
+def _resolve_selector(cfg: EvaluateConfig, tasks: list[str], strategies: list[str], explicit):
+    """The selector the run deploys: ``selector.*``, then a selector file's choice for the keys
+    the command line left alone, or a deployment profile instead of both. Returns the selector
+    keys, the temperature mode the file's choice was made with (or ``None``) and the profile
+    (or ``None``)."""
+    selector = dataclasses.asdict(cfg.selector)
+    temperature_mode = None  # what the selector file's winner was chosen with (shared/per_head)
+    profile = _resolve_profile(cfg, tasks, explicit) if cfg.profile else None
+    if cfg.selector_file and profile is None:
+        chosen = read_selector_file(cfg.selector_file)["chosen"]
+        temperature_mode = chosen.get("temperature_mode")
+        for file_key, key in _SELECTOR_FILE_KEYS.items():
+            if (
+                file_key in chosen
+                and f"selector.{key}" not in explicit
+                and "selector" not in explicit
+            ):
+                selector[key] = chosen[file_key]
+    if selector["method"] not in SELECTION_METHODS:
+        raise ConfigError(
+            f"selector.method must be one of {', '.join(SELECTION_METHODS)}, got "
+            f"{selector['method']!r}"
+        )
+    _check_selector(selector)
+    _check_used(selector, explicit, strategies)
+    return selector, temperature_mode, profile
+
+
+def _resolve_temperatures(cfg, ckpt_path, tasks, strategies, profile, temperature_mode):
+    """The temperature file and its fingerprints: ``(path, SHA-256 when ua-calibrated deploys
+    it, SHA-256 when it covers the tasks)``. The second is ``None`` without ua-calibrated; the
+    third makes every strategy log the calibrated signals too (they change no action, so no
+    greedy fingerprint depends on them)."""
+    from uatorchrl.modules import TemperatureScaler
+    from uatorchrl.policy import base_strategy
+
+    temps = cfg.temperatures or str(ckpt_path.parent / "calibration" / "temperatures.json")
+    signal_sha = None
+    if Path(temps).is_file():
+        try:
+            if all(t in TemperatureScaler.load(temps).tasks for t in tasks):
+                signal_sha = sha256_file(temps)
+        except (ValueError, KeyError, json.JSONDecodeError):
+            signal_sha = None  # unreadable here; ua-calibrated (if asked) reports it below
+    if "ua-calibrated" not in {base_strategy(s) for s in strategies}:
+        return temps, None, signal_sha
+    if not Path(temps).is_file():
+        raise ConfigError(
+            f"temperature file {temps} not found (needed by ua-calibrated); run "
+            f"`uatorchrl calibrate checkpoint={ckpt_path}` or set temperatures=<file>"
+        )
+    scaler = read_temperature_file(temps, fix=f"`uatorchrl calibrate checkpoint={ckpt_path}`")
+    missing = [t for t in tasks if t not in scaler.tasks]
+    if missing:
+        raise ConfigError(
+            f"{temps} has no temperature for {missing}; calibrate them with `uatorchrl "
+            f"calibrate checkpoint={ckpt_path} tasks=[{','.join(missing)}]`"
+        )
+    have = "per_head" if scaler.per_head else "shared"
+    if profile is not None:
+        try:
+            profile.check_temperatures(scaler.per_head)
+        except ValueError as err:
+            raise ConfigError(f"profile={cfg.profile}: {err}") from err
+    if temperature_mode is not None and temperature_mode != have:
+        # the sweep and the online check chose the selector with these temperatures: the
+        # other kind would deploy a setting nobody chose
+        raise ConfigError(
+            f"{cfg.selector_file} chose its selector with {temperature_mode} temperatures "
+            f"(chosen.temperature_mode), but {temps} holds {have} ones: set temperatures=<the "
+            f"file of `uatorchrl calibrate checkpoint={ckpt_path}"
+            f"{' per_head=true' if temperature_mode == 'per_head' else ''}`>"
+        )
+    return temps, sha256_file(temps), signal_sha
 
 
 def resolve_abstain(cfg: AbstainConfig) -> dict[str, Any]:
@@ -483,16 +521,16 @@ def resolve_abstain(cfg: AbstainConfig) -> dict[str, Any]:
 def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
     """Run (or resume) the evaluation a config describes; returns the summary.
 
+    The way through: :func:`resolve` checks the config and fixes every fingerprint input; the
+    episodes already in ``out`` with the same fingerprints are skipped; the rest are played by
+    one branching worker pool (``collector.branching``) or task by task, strategy by strategy
+    (in lockstep behind greedy first with ``collector.lockstep``), each episode appended to the
+    logs as it ends; :func:`~uatorchrl.evaluation.report.summarise` writes the report.
+
     Raises:
         ConfigError, CheckpointError: see :func:`resolve`.
     """
     import torch
-    from tqdm import tqdm
-
-    from uatorchrl.checkpoint import load_actor
-    from uatorchrl.evaluation.rollout import run_episodes
-    from uatorchrl.modules import TemperatureScaler, load_success_model
-    from uatorchrl.policy import base_strategy, make_policy
 
     run = resolve(cfg)
     if run["threads"]:
@@ -500,6 +538,35 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
     out = Path(run["out"])
     write_run_file(out, run)
     rows = read_episodes(out)
+    todo = _todo(run, rows)
+    session = _Session(run, rows, done=len(run["seeds"]) * len(todo) - sum(map(len, todo.values())))
+    try:
+        if run["branching"]:  # one worker pool for the whole run; the report at the end
+            _branching(run, todo, session.policy_for, session.record, session.bar)
+        else:
+            for task in run["tasks"]:
+                pending = {s: todo[task, s] for s in run["strategies"] if todo[task, s]}
+                if run["lockstep"] and len(pending) > 1:
+                    pending = _lockstep(
+                        task, pending, session.policy_for, session.play, session.record,
+                        session.bar,
+                    )  # fmt: skip
+                    summarise(run, rows, out)
+                for strategy, seeds in pending.items():
+                    on_episode = functools.partial(session.record, strategy=strategy)
+                    session.play(task, strategy, session.policy_for(strategy), seeds, on_episode)
+                    summarise(run, rows, out)
+    finally:
+        session.close()
+    result = summarise(run, rows, out)
+    if run["logger"]:
+        log_results(result, make_logger(run["logger"], out, exp_name="evaluation"))
+    return result
+
+
+def _todo(run: dict[str, Any], rows: list[dict[str, Any]]) -> dict[tuple[str, str], list[int]]:
+    """Per ``(task, strategy)``, the run's seeds without a current episode in ``rows`` (one
+    whose fingerprint matches the run's); prints how many are done."""
     have = {(r["task"], r["strategy"], r["seed"]) for r in current_rows(run, rows)}
     todo = {
         (t, s): [x for x in run["seeds"] if (t, s, x) not in have]
@@ -507,28 +574,53 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
         for s in run["strategies"]
     }
     n_todo = sum(len(v) for v in todo.values())
-    n_all = len(run["seeds"]) * len(run["tasks"]) * len(run["strategies"])
+    n_all = len(run["seeds"]) * len(todo)
+    out = Path(run["out"])
     print(f"{n_all - n_todo} of {n_all} episodes already in {out / EPISODES_FILE}; {n_todo} to run")
-    actor, _ = load_actor(run["checkpoint"])
-    scaler = (
-        TemperatureScaler.load(run["temperatures"])
-        if "ua-calibrated" in {base_strategy(s) for s in run["strategies"]}
-        or run["signal_temperatures_sha256"]
-        else None
-    )
-    help_kwargs = {}
-    if run["abstain"] is not None:
-        help_kwargs = {
-            "success_model": load_success_model(run["abstain_source"]["model"]),
-            "help_threshold": run["abstain"]["threshold"],
-            "help_rule": run["abstain"]["rule"],
-        }
-    log = EpisodeLog(out / EPISODES_FILE)
-    kf_log = EpisodeLog(out / KEYFRAMES_FILE)
-    bar = tqdm(total=n_all, initial=n_all - n_todo, disable=not run["progress"], desc="episodes")
-    sel_kwargs = _selector_kwargs(run["tau"], run["search_size"], dict(run["selector_extra"] or {}))
+    return todo
 
-    def record(res: dict[str, Any], strategy: str) -> None:
+
+class _Session:
+    """What one evaluation holds while its episodes play: the actor and the temperatures it
+    deploys (loaded once), the open episode and keyframe logs, the progress bar.
+
+    :meth:`policy_for` builds a strategy's policy, :meth:`play` runs seeds of one task through
+    :func:`~uatorchrl.evaluation.rollout.run_episodes`, and :meth:`record` appends an episode
+    (its keyframe block first) to the logs and to ``rows``.
+    """
+
+    def __init__(self, run: dict[str, Any], rows: list[dict[str, Any]], done: int) -> None:
+        from tqdm import tqdm
+
+        from uatorchrl.checkpoint import load_actor
+        from uatorchrl.modules import TemperatureScaler, load_success_model
+        from uatorchrl.policy import base_strategy
+
+        self.run, self.rows, self.out = run, rows, Path(run["out"])
+        self.actor, _ = load_actor(run["checkpoint"])
+        needs_scaler = "ua-calibrated" in {base_strategy(s) for s in run["strategies"]}
+        self.scaler = (
+            TemperatureScaler.load(run["temperatures"])
+            if needs_scaler or run["signal_temperatures_sha256"]
+            else None
+        )
+        self.help_kwargs: dict[str, Any] = {}
+        if run["abstain"] is not None:
+            self.help_kwargs = {
+                "success_model": load_success_model(run["abstain_source"]["model"]),
+                "help_threshold": run["abstain"]["threshold"],
+                "help_rule": run["abstain"]["rule"],
+            }
+        self.selector_kwargs = _selector_kwargs(
+            run["tau"], run["search_size"], dict(run["selector_extra"] or {})
+        )
+        self.log = EpisodeLog(self.out / EPISODES_FILE)
+        self.kf_log = EpisodeLog(self.out / KEYFRAMES_FILE)
+        n_all = len(run["seeds"]) * len(run["tasks"]) * len(run["strategies"])
+        self.bar = tqdm(total=n_all, initial=done, disable=not run["progress"], desc="episodes")
+
+    def record(self, res: dict[str, Any], strategy: str) -> None:
+        run = self.run
         keyframes = res.pop("keyframe_log", [])
         if isinstance(res.get("lockstep"), dict):
             res.pop("lockstep")  # run_episodes' per-strategy lockstep info, not provenance
@@ -536,29 +628,38 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
         tag = {k: row[k] for k in ("task", "strategy", "seed", "fingerprint")}
         tag["signal_temperatures_sha256"] = run["signal_temperatures_sha256"]
         # the keyframes first: an episode line always has its keyframe block before it
-        kf_log.write_many([{**tag, **k} for k in keyframes])
-        log.write(row)
-        rows.append(row)
+        self.kf_log.write_many([{**tag, **k} for k in keyframes])
+        self.log.write(row)
+        self.rows.append(row)
 
-    def policy_for(strategy: str):
-        help_ = help_kwargs if strategy != base_strategy(strategy) else {}
-        if run["profile"] is not None:  # each task's own selector, routed by "task"
-            return make_policy(actor, strategy, scaler=scaler, per_task=run["profile"], **help_)
+    def policy_for(self, strategy: str):
+        from uatorchrl.policy import base_strategy, make_policy
+
+        help_ = self.help_kwargs if strategy != base_strategy(strategy) else {}
+        if self.run["profile"] is not None:  # each task's own selector, routed by "task"
+            return make_policy(
+                self.actor, strategy, scaler=self.scaler, per_task=self.run["profile"], **help_
+            )
         return make_policy(
-            actor,
+            self.actor,
             strategy,
-            scaler=scaler,
-            distance=run["distance"],
-            selection=run["selection"],
+            scaler=self.scaler,
+            distance=self.run["distance"],
+            selection=self.run["selection"],
             **help_,
-            **sel_kwargs,
+            **self.selector_kwargs,
         )
 
-    def play(task: str, strategy: str, policy, seeds: list[int], on_episode, progress=bar):
+    def play(self, task: str, strategy: str, policy, seeds: list[int], on_episode, progress=True):
+        from uatorchrl.evaluation.rollout import run_episodes
+
+        run, bar = self.run, self.bar
         # the first `video` seeds of the run are filmed (those still to run)
         filmed = [x for x in run["seeds"][: run["video"]] if x in seeds]
-        env_kwargs = (
-            {"video_dir": str(out / "videos" / strategy), "video_seeds": filmed} if filmed else {}
+        env_kwargs: dict[str, Any] = (
+            {"video_dir": str(self.out / "videos" / strategy), "video_seeds": filmed}
+            if filmed
+            else {}
         )
         if run["variation"] is not None:
             env_kwargs["variation"] = run["variation"]
@@ -574,38 +675,16 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
             )[task],
             env_kwargs=env_kwargs,
             on_episode=on_episode,
-            progress=progress,
+            progress=bar if progress else None,
             backend=run["backend"],
             ray_address=run["ray_address"],
         )
         bar.write(f"{task} {strategy}: {len(seeds)} episodes in {time.perf_counter() - t0:.0f} s")
 
-    try:
-        if run["branching"]:  # one worker pool for the whole run; the report at the end
-            _branching(run, todo, policy_for, record, bar)
-        else:
-            for task in run["tasks"]:
-                pending = {s: todo[task, s] for s in run["strategies"] if todo[task, s]}
-                if run["lockstep"] and len(pending) > 1:
-                    pending = _lockstep(task, pending, policy_for, play, record, bar)
-                    summarise(run, rows, out)
-                for strategy, seeds in pending.items():
-                    play(
-                        task,
-                        strategy,
-                        policy_for(strategy),
-                        seeds,
-                        functools.partial(record, strategy=strategy),
-                    )
-                    summarise(run, rows, out)
-    finally:
-        bar.close()
-        log.close()
-        kf_log.close()
-    result = summarise(run, rows, out)
-    if run["logger"]:
-        log_results(result, make_logger(run["logger"], out, exp_name="evaluation"))
-    return result
+    def close(self) -> None:
+        self.bar.close()
+        self.log.close()
+        self.kf_log.close()
 
 
 def _lockstep(task, pending, policy_for, play, record, bar) -> dict[str, list[int]]:
@@ -638,7 +717,7 @@ def _lockstep(task, pending, policy_for, play, record, bar) -> dict[str, list[in
             bar.update(1)
 
     bar.write(f"{task}: {', '.join(strategies)} in lockstep behind {lead} ({len(seeds)} seeds)")
-    play(task, lead, policy, seeds, on_episode, progress=None)
+    play(task, lead, policy, seeds, on_episode, progress=False)
     left = {s: sorted(v) for s, v in rest.items() if v}
     bar.write(
         f"{task}: "

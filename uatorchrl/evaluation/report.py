@@ -58,66 +58,25 @@ __all__ = [
 
 
 def summarise(run: dict[str, Any], rows: list[dict[str, Any]], out: Path) -> dict[str, Any]:
-    """Tables, paired statistics and the figure from the episode rows; written under ``out``."""
+    """Tables, paired statistics and the figure from the episode rows; written under ``out``.
+
+    Only the rows whose fingerprint matches ``run`` count. Writes ``results.json`` (the
+    returned dict), ``results.csv``, ``results.md`` and ``figure2.png``.
+    """
     by: dict[tuple[str, str], dict[int, dict[str, Any]]] = {}
     for r in current_rows(run, rows):
         by.setdefault((r["task"], r["strategy"]), {})[r["seed"]] = r
-    table: dict[str, dict[str, Any]] = {}
-    for task in run["tasks"]:
-        table[task] = {}
-        for s in run["strategies"]:
-            eps = by.get((task, s), {})
-            succ = [int(e["success"]) for e in eps.values()]
-            p, se = success_rate(succ)
-            lo, hi = wilson_interval(sum(succ), len(succ))
-            kfs = [e["keyframes"] for e in eps.values()]
-            table[task][s] = {
-                "success": p,
-                "se": se,
-                "ci_low": lo,  # Wilson 95 % score interval (not 0-wide at 0 % or 100 %)
-                "ci_high": hi,
-                "episodes": len(succ),
-                "keyframes": int(sum(kfs)),
-                "mean_keyframes": float(np.mean(kfs)) if kfs else float("nan"),
-                "planning_failures": int(sum(e["planning_failures"] for e in eps.values())),
-                "changed_keyframes": int(sum(e.get("changed", 0) for e in eps.values())),
-            }
-    average = {}
-    for s in run["strategies"]:
-        ps = [table[t][s]["success"] for t in run["tasks"] if table[t][s]["episodes"]]
-        ses = [table[t][s]["se"] for t in run["tasks"] if table[t][s]["episodes"]]
-        average[s] = {
-            "success": float(np.mean(ps)) if ps else float("nan"),
-            # the SE of an equal-weight mean of independent task rates
-            "se": float(np.sqrt(np.sum(np.square(ses))) / len(ses)) if ses else float("nan"),
-            "episodes": int(sum(table[t][s]["episodes"] for t in run["tasks"])),
-        }
-    comparisons = {}
-    for s in run["strategies"]:
-        if s == "greedy" or "greedy" not in run["strategies"]:
-            continue
-        a, b, per_task = {}, {}, {}
-        for task in run["tasks"]:
-            common = sorted(set(by.get((task, s), {})) & set(by.get((task, "greedy"), {})))
-            if not common:
-                continue
-            a[task] = np.array([int(by[task, s][x]["success"]) for x in common])
-            b[task] = np.array([int(by[task, "greedy"][x]["success"]) for x in common])
-            per_task[task] = {
-                "difference": float(a[task].mean() - b[task].mean()),
-                **mcnemar_exact(a[task], b[task]),
-                "pairs": len(common),
-            }
-        if a:
-            boot = paired_bootstrap(a, b, n_boot=int(run["bootstrap"]), seed=0)
-            pooled = mcnemar_exact(
-                np.concatenate(list(a.values())), np.concatenate(list(b.values()))
-            )
-            comparisons[f"{s} - greedy"] = {
-                "overall": boot,
-                "mcnemar": pooled,
-                "per_task": per_task,
-            }
+    table = {
+        t: {s: _cell_stats(by.get((t, s), {})) for s in run["strategies"]} for t in run["tasks"]
+    }
+    average = {s: _average(table, run["tasks"], s) for s in run["strategies"]}
+    comparisons = {
+        f"{s} - greedy": c
+        for s in run["strategies"]
+        if s != "greedy" and "greedy" in run["strategies"]
+        for c in [_against_greedy(by, run["tasks"], s, int(run["bootstrap"]))]
+        if c is not None
+    }
     abstention = abstention_summary(run, by)
     # only a run with distractors logs their columns: no keyframe-log read after every block else
     distractors = (
@@ -138,75 +97,106 @@ def summarise(run: dict[str, Any], rows: list[dict[str, Any]], out: Path) -> dic
         result["distractors"] = distractors
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(result, indent=1, default=str))
-    with open(out / "results.csv", "w", newline="") as f:
-        w = csv.writer(f)
-        w.writerow(
-            [
-                "task",
-                "strategy",
-                "episodes",
-                "success",
-                "se",
-                "mean_keyframes",
-                "planning_failures",
-                "changed_keyframes",
-                "ci_low",
-                "ci_high",
-            ]
-        )
-        for task in run["tasks"]:
-            for s in run["strategies"]:
-                e = table[task][s]
-                w.writerow(
-                    [
-                        task,
-                        s,
-                        e["episodes"],
-                        e["success"],
-                        e["se"],
-                        e["mean_keyframes"],
-                        e["planning_failures"],
-                        e["changed_keyframes"],
-                        e["ci_low"],
-                        e["ci_high"],
-                    ]
-                )
-        for s in run["strategies"]:
-            w.writerow(
-                [
-                    "average",
-                    s,
-                    average[s]["episodes"],
-                    average[s]["success"],
-                    average[s]["se"],
-                    "",
-                    "",
-                    "",
-                    "",
-                    "",
-                ]
-            )
+    _write_csv(out / "results.csv", run, table, average)
     (out / "results.md").write_text(
         markdown_table(run, table, average, comparisons)
         + abstention_markdown(abstention)
         + distractor_markdown(distractors)
         + video_links(out)
     )
+    _plot(out / "figure2.png", run, table, average)
+    return result
+
+
+def _cell_stats(eps: dict[int, dict[str, Any]]) -> dict[str, Any]:
+    """One task and strategy's row of the table, from its episodes by seed."""
+    succ = [int(e["success"]) for e in eps.values()]
+    p, se = success_rate(succ)
+    lo, hi = wilson_interval(sum(succ), len(succ))
+    kfs = [e["keyframes"] for e in eps.values()]
+    return {
+        "success": p,
+        "se": se,
+        "ci_low": lo,  # Wilson 95 % score interval (not 0-wide at 0 % or 100 %)
+        "ci_high": hi,
+        "episodes": len(succ),
+        "keyframes": int(sum(kfs)),
+        "mean_keyframes": float(np.mean(kfs)) if kfs else float("nan"),
+        "planning_failures": int(sum(e["planning_failures"] for e in eps.values())),
+        "changed_keyframes": int(sum(e.get("changed", 0) for e in eps.values())),
+    }
+
+
+def _average(table: dict[str, dict[str, Any]], tasks: list[str], s: str) -> dict[str, Any]:
+    """Strategy ``s``'s equal-weight mean over the tasks that have episodes."""
+    ps = [table[t][s]["success"] for t in tasks if table[t][s]["episodes"]]
+    ses = [table[t][s]["se"] for t in tasks if table[t][s]["episodes"]]
+    return {
+        "success": float(np.mean(ps)) if ps else float("nan"),
+        # the SE of an equal-weight mean of independent task rates
+        "se": float(np.sqrt(np.sum(np.square(ses))) / len(ses)) if ses else float("nan"),
+        "episodes": int(sum(table[t][s]["episodes"] for t in tasks)),
+    }
+
+
+def _against_greedy(by, tasks: list[str], s: str, n_boot: int) -> dict[str, Any] | None:
+    """``s - greedy`` on the seeds both played: per task the difference and exact McNemar; over
+    the tasks the paired bootstrap and the pooled McNemar. ``None``: no common seed."""
+    a, b, per_task = {}, {}, {}
+    for task in tasks:
+        common = sorted(set(by.get((task, s), {})) & set(by.get((task, "greedy"), {})))
+        if not common:
+            continue
+        a[task] = np.array([int(by[task, s][x]["success"]) for x in common])
+        b[task] = np.array([int(by[task, "greedy"][x]["success"]) for x in common])
+        per_task[task] = {
+            "difference": float(a[task].mean() - b[task].mean()),
+            **mcnemar_exact(a[task], b[task]),
+            "pairs": len(common),
+        }
+    if not a:
+        return None
+    return {
+        "overall": paired_bootstrap(a, b, n_boot=n_boot, seed=0),
+        "mcnemar": mcnemar_exact(
+            np.concatenate(list(a.values())), np.concatenate(list(b.values()))
+        ),
+        "per_task": per_task,
+    }
+
+
+_CSV_COLUMNS = ("episodes", "success", "se", "mean_keyframes", "planning_failures",
+                "changed_keyframes", "ci_low", "ci_high")  # fmt: skip
+
+
+def _write_csv(path: Path, run: dict[str, Any], table, average) -> None:
+    """``results.csv``: a row per task and strategy, then the averages (episodes, success, SE)."""
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["task", "strategy", *_CSV_COLUMNS])
+        for task in run["tasks"]:
+            for s in run["strategies"]:
+                w.writerow([task, s, *(table[task][s][k] for k in _CSV_COLUMNS)])
+        for s in run["strategies"]:
+            a = average[s]
+            w.writerow(["average", s, a["episodes"], a["success"], a["se"], *[""] * 5])
+
+
+def _plot(path: Path, run: dict[str, Any], table, average) -> None:
+    """The success bars with their SEs per task, and the average (the paper's Figure 2)."""
+    strategies = run["strategies"]
     plot_table = {
-        t: {s: (table[t][s]["success"], table[t][s]["se"]) for s in run["strategies"]}
+        t: {s: (table[t][s]["success"], table[t][s]["se"]) for s in strategies}
         for t in run["tasks"]
     }
-    plot_table["average"] = {
-        s: (average[s]["success"], average[s]["se"]) for s in run["strategies"]
-    }
-    n = min((table[t][s]["episodes"] for t in run["tasks"] for s in run["strategies"]), default=0)
+    plot_table["average"] = {s: (average[s]["success"], average[s]["se"]) for s in strategies}
+    n = min((table[t][s]["episodes"] for t in run["tasks"] for s in strategies), default=0)
     plot_success_bars(
         plot_table,
-        out / "figure2.png",
-        strategies=run["strategies"],
+        path,
+        strategies=strategies,
         footnote=f"{n}+ episodes per task and strategy, paired seeds; {machine_info()['summary']}",
     )
-    return result
 
 
 def abstention_summary(

@@ -416,6 +416,68 @@ def _ray_collector(
         ) from err
 
 
+def _check_arguments(
+    seeds: list[int], workers: int, backend: str, collector_kwargs: dict[str, Any] | None
+) -> tuple[str, dict[str, Any]]:
+    """:func:`run_episodes`' arguments, checked: returns the backend (a legacy
+    ``collector_kwargs["backend"]`` read as it) and the other collector arguments."""
+    if len(set(seeds)) != len(seeds):
+        raise ValueError("seeds must be distinct")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    extra = dict(collector_kwargs or {})
+    if "backend" in extra:
+        legacy = extra.pop("backend")
+        if backend not in ("local", legacy):
+            raise ConfigError(f"backend={backend!r} and collector_kwargs backend={legacy!r} differ")
+        backend = legacy
+    if backend not in BACKENDS:
+        raise ConfigError(f"unknown backend {backend!r}: use one of {', '.join(BACKENDS)}")
+    return backend, extra
+
+
+def _make_collector(
+    task: str,
+    policy: Callable,
+    seeds: list[int],
+    workers: int,
+    max_keyframes: int | None,
+    env_kwargs: dict[str, Any],
+    backend: str,
+    extra: dict[str, Any],
+    **ray_kwargs: Any,
+):
+    """The collector that plays ``seeds`` (round-robin over ``workers`` envs): ``Collector``
+    for one local worker, ``MultiSyncCollector`` for more, ``Collector(backend="ray")`` on
+    Ray. Returns it, whether its batches carry a worker dimension, and its ``total_frames``."""
+    from tensordict.nn import InteractionType  # noqa: PLC0415
+
+    chunks = _split(seeds, workers)
+    fns = [
+        functools.partial(_env_with_pid, task, episode_seeds=chunk, **env_kwargs)
+        for chunk in chunks
+    ]
+    kw: dict[str, Any] = {
+        "frames_per_batch": workers,
+        "total_frames": -1,
+        "exploration_type": InteractionType.DETERMINISTIC,
+        **extra,
+    }
+    if max_keyframes is not None:
+        kw["max_frames_per_traj"] = int(max_keyframes)
+    if backend == "ray":
+        # RayCollector's loop runs while collected_frames < total_frames: -1 yields nothing.
+        if kw["total_frames"] is None or kw["total_frames"] < 0:
+            kw["total_frames"] = _frame_bound(task, chunks, max_keyframes, env_kwargs)
+        collector = _ray_collector(fns, policy, kw, task=task, seeds=seeds, **ray_kwargs)
+        # RayCollector(sync=True) stacks the workers' [1] batches: [W, 1]
+        return collector, True, kw["total_frames"]
+    if workers == 1:
+        return Collector(fns[0], policy, **kw), False, kw["total_frames"]
+    kw.setdefault("weight_updater", FrozenPolicy())
+    return MultiSyncCollector(fns, policy, cat_results="stack", **kw), True, kw["total_frames"]
+
+
 def run_episodes(
     task: str,
     policy: Callable,
@@ -484,60 +546,15 @@ def run_episodes(
         EvaluationError: a Ray worker that failed or was lost, a cluster without the CPUs,
             Ray not installed, or a collector that stopped before every seed had a result.
     """
-    from tensordict.nn import InteractionType  # noqa: PLC0415
-
     seeds = [int(s) for s in seeds]
-    if len(set(seeds)) != len(seeds):
-        raise ValueError("seeds must be distinct")
-    if workers < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
-    extra = dict(collector_kwargs or {})
-    if "backend" in extra:
-        legacy = extra.pop("backend")
-        if backend not in ("local", legacy):
-            raise ConfigError(f"backend={backend!r} and collector_kwargs backend={legacy!r} differ")
-        backend = legacy
-    if backend not in BACKENDS:
-        raise ConfigError(f"unknown backend {backend!r}: use one of {', '.join(BACKENDS)}")
+    backend, extra = _check_arguments(seeds, workers, backend, collector_kwargs)
     if not seeds:
         return []
-    workers = min(workers, len(seeds))
-    env_kwargs = dict(env_kwargs or {})
-    chunks = _split(seeds, workers)
-    fns = [
-        functools.partial(_env_with_pid, task, episode_seeds=chunk, **env_kwargs)
-        for chunk in chunks
-    ]
-    kw: dict[str, Any] = {
-        "frames_per_batch": workers,
-        "total_frames": -1,
-        "exploration_type": InteractionType.DETERMINISTIC,
-        **extra,
-    }
-    if max_keyframes is not None:
-        kw["max_frames_per_traj"] = int(max_keyframes)
-    if backend == "ray":
-        # RayCollector's loop runs while collected_frames < total_frames: -1 yields nothing.
-        if kw["total_frames"] is None or kw["total_frames"] < 0:
-            kw["total_frames"] = _frame_bound(task, chunks, max_keyframes, env_kwargs)
-        collector = _ray_collector(
-            fns,
-            policy,
-            kw,
-            task=task,
-            seeds=seeds,
-            ray_address=ray_address,
-            ray_init_kwargs=ray_init_kwargs,
-            num_cpus_per_worker=num_cpus_per_worker,
-        )
-        worker_dim = True  # RayCollector(sync=True) stacks the workers' [1] batches: [W, 1]
-    else:
-        if workers == 1:
-            collector = Collector(fns[0], policy, **kw)
-        else:
-            kw.setdefault("weight_updater", FrozenPolicy())
-            collector = MultiSyncCollector(fns, policy, cat_results="stack", **kw)
-        worker_dim = workers > 1
+    collector, worker_dim, total_frames = _make_collector(
+        task, policy, seeds, min(workers, len(seeds)), max_keyframes, dict(env_kwargs or {}),
+        backend, extra, ray_address=ray_address, ray_init_kwargs=ray_init_kwargs,
+        num_cpus_per_worker=num_cpus_per_worker,
+    )  # fmt: skip
     folder = EpisodeFolder(seeds)
     results: list[dict[str, Any]] = []
     try:
@@ -563,7 +580,7 @@ def run_episodes(
         raise _missing_error(
             task,
             folder.remaining,
-            f"the collector stopped after {kw['total_frames']} frames (total_frames) "
+            f"the collector stopped after {total_frames} frames (total_frames) "
             "with episodes unfinished: raise total_frames in collector_kwargs or leave it unset",
             finished=len(folder.done),
         )
