@@ -39,6 +39,7 @@ benchmark: $(STAMP)
 	$(BIN)/python benchmarks/selector.py
 	$(BIN)/python benchmarks/temperature.py
 	$(BIN)/python benchmarks/env.py
+	$(BIN)/python benchmarks/env_rebuild.py
 	$(BIN)/python benchmarks/actor.py
 	$(BIN)/python benchmarks/evaluate.py
 

@@ -73,17 +73,31 @@ def _digests(results):
 
 
 @pytest.fixture(scope="module")
-def cluster():
+def expert_actions(pickcube_env):
+    assert pickcube_env.spec_task.env_id == TASK
+    ep = record_expert_episode(pickcube_env, EXPERT)  # the session's env (tests/conftest.py)
+    assert ep.success
+    return torch.stack([k["action"] for k in ep.keyframes])
+
+
+@pytest.fixture(scope="module")
+def cluster(expert_actions):
     """The module's local two-CPU Ray instance, started the way a user's first evaluation starts
     it: ``run_episodes(backend="ray", ray_address=None)`` calls ``ray.init`` itself (shipping the
-    package in the job's runtime_env). Yields that first call's results."""
+    package in the job's runtime_env). That first call plays the three seeds on two actors
+    (every Ray actor is a fresh process that builds its own env and renders for the first time,
+    ~17 CPU-seconds here, so the module starts as few as it can); yields its results and the
+    episodes seen by ``on_episode``."""
     if ray.is_initialized():
         ray.shutdown()
+    policy = SeedScriptedPolicy({EXPERT: expert_actions}, unreachable=[UNREACHABLE])
+    seen = []
     first = run_episodes(
-        TASK, SeedScriptedPolicy(), [STAY], max_keyframes=1, backend="ray",
+        TASK, policy, [EXPERT, UNREACHABLE, STAY], workers=2, max_keyframes=len(expert_actions),
+        backend="ray", on_episode=seen.append,
         ray_init_kwargs={"num_cpus": 2, "include_dashboard": False},
     )  # fmt: skip
-    yield first
+    yield first, seen
     ray.shutdown()
 
 
@@ -101,21 +115,15 @@ def _raylet_of(pid: int) -> int | None:
 @pytest.mark.workers
 def test_run_episodes_starts_its_own_local_instance(cluster):
     # the fixture's first run_episodes found Ray unconnected and connected it (ray_address=None):
-    # a local instance of the CPUs asked for, the package shipped, the seed played by an actor
+    # a local instance of the CPUs asked for, the package shipped, the seeds played by two
+    # actors, neither of them this process
     assert ray.is_initialized() and ray.cluster_resources().get("CPU") == 2
     shipped = ray.get_runtime_context().runtime_env.get("py_modules") or []
     assert len(shipped) == 1 and str(shipped[0]).endswith(".zip"), shipped  # uatorchrl, by value
-    (res,) = cluster
-    assert res["seed"] == STAY and res["keyframes"] == 1
-    assert res["worker_pid"] != os.getpid() and _raylet_of(res["worker_pid"]) is not None
-
-
-@pytest.fixture(scope="module")
-def expert_actions(pickcube_env):
-    assert pickcube_env.spec_task.env_id == TASK
-    ep = record_expert_episode(pickcube_env, EXPERT)  # the session's env (tests/conftest.py)
-    assert ep.success
-    return torch.stack([k["action"] for k in ep.keyframes])
+    results, _ = cluster
+    pids = {r["worker_pid"] for r in results}
+    assert len(pids) == 2 and os.getpid() not in pids
+    assert all(_raylet_of(p) is not None for p in pids)  # Ray workers, not local processes
 
 
 @pytest.mark.sim
@@ -132,22 +140,13 @@ def test_ray_gives_the_local_per_seed_outcomes(cluster, expert_actions):
         UNREACHABLE: (False, k, k, True),
         STAY: (False, k, 0, True),
     }
-    for workers in (2,):  # two actors: whichever played which seed, the same episodes
-        seen = []
-        res = run_episodes(
-            TASK,
-            policy,
-            seeds,
-            workers=workers,
-            max_keyframes=k,
-            backend="ray",
-            on_episode=seen.append,
-        )
-        assert _table(res) == local, f"{workers} Ray worker(s)"
-        # bit-identical episodes in other processes, whichever worker played which seed
-        assert _digests(res) == _digests(local_res), f"{workers} Ray worker(s)"
-        assert len(res) == len(seeds) and seen == res
-        assert all(r["task"] == TASK for r in res)
+    # two actors: whichever played which seed, the same episodes
+    res, seen = cluster
+    assert _table(res) == local
+    # bit-identical episodes in other processes, whichever worker played which seed
+    assert _digests(res) == _digests(local_res)
+    assert len(res) == len(seeds) and seen == res
+    assert all(r["task"] == TASK for r in res)
 
 
 @pytest.mark.sim
@@ -276,12 +275,13 @@ def test_the_user_guide_s_cluster_recipe_with_token_authentication(tmp_path):
         current = "/tmp/ray/ray_current_cluster"
         if os.path.isfile(current) and str(port) in open(current).read():
             os.remove(current)  # in case Ray wrote it there anyway
-    local = subprocess.run(
-        [os.path.join(bin_, "uatorchrl"), "evaluate", *args, f"out={tmp_path / 'local'}"],
-        env=env, cwd=root, capture_output=True, text=True, timeout=600,
-    )  # fmt: skip
-    assert local.returncode == 0, local.stderr[-2000:]
+    # the reference episode, here: this process renders already (a subprocess would start
+    # Python and its renderer again, ~17 CPU-seconds)
+    from uatorchrl.cli import run
     from uatorchrl.evaluation.store import read_episodes
+
+    here = [a.replace("checkpoints/", f"{root}/checkpoints/") for a in args]
+    assert run("evaluate", [*here, f"out={tmp_path / 'local'}"]) == 0
 
     ray_rows, local_rows = read_episodes(tmp_path / "ray"), read_episodes(tmp_path / "local")
     assert [r["digest"] for r in ray_rows] == [r["digest"] for r in local_rows] and ray_rows

@@ -139,6 +139,30 @@ def _quiet_maniskill() -> None:
     warnings.filterwarnings("ignore", message="component.pose can be ambiguous")
 
 
+_RENDERERS: dict[str, Any] = {}
+"""One SAPIEN render system per render device, held for the life of the process."""
+
+
+def _keep_renderer(device: Any) -> None:
+    """Hold a render system on ``device`` for the rest of the process.
+
+    SAPIEN keeps its compiled render pipelines only while a render system on their device
+    lives: without one, every env built after the last was closed compiles them again. With
+    the CPU renderer (Mesa lavapipe) that is most of an env's cost: measured on a 2-core
+    x86-64 VM, PickCube-v1 built, reset and closed three times in a row took 13.1, 11.3 and
+    11.7 CPU-seconds, and 14.3, 1.4 and 1.4 with one render system held. One process builds
+    envs in a row wherever it evaluates ``(task, strategy)`` blocks with one worker
+    (``run_episodes`` builds the collector's env per call) or records demos task by task.
+    """
+    if device is None:
+        return
+    key = str(device)
+    if key not in _RENDERERS:
+        import sapien  # noqa: PLC0415
+
+        _RENDERERS[key] = sapien.render.RenderSystem(device)
+
+
 def _keyframe_task_class(
     env_id: str,
     cameras: Sequence[CameraSpec],
@@ -473,6 +497,7 @@ class ManiSkillKeyframeEnv(EnvBase):
             render_backend=render_backend,
             num_envs=1,
         )
+        _keep_renderer(getattr(self._env.unwrapped, "_render_device", None))
         # follow keyframe paths without per-step observations and task evaluation; False: every
         # simulation step is evaluated as ManiSkill's own step would (what a trace records)
         self.quiet_paths = True
