@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 from _observations import random_observation
@@ -153,3 +154,129 @@ def test_signals_add_the_distractor_columns_only_when_the_cloud_is_labelled():
         want = {f"{voxel}_distractor_cm", f"{voxel}_task_cm", f"{voxel}_on_distractor"}
         assert want <= names(out)
     assert torch.isnan(out["signals", "argmax_task_cm"]).all()  # no task object labelled
+
+
+# ----------------------------------------------------------------------------------------
+# The heatmaps' shape beyond the max
+# ----------------------------------------------------------------------------------------
+def _flood_fill_modes(logits: torch.Tensor, threshold: float, connectivity: int) -> dict:
+    """The brute-force reference: a breadth-first flood fill over python lists, the
+    neighbourhood written out by hand (faces: one axis differs by 1; edges: up to two; corners:
+    up to three), probabilities from math.exp in float64."""
+    X, Y, Z = logits.shape
+    vals = logits.double().tolist()
+    top = max(v for plane in vals for row in plane for v in row)
+    w = {
+        (x, y, z): math.exp(vals[x][y][z] - top)
+        for x in range(X)
+        for y in range(Y)
+        for z in range(Z)
+    }
+    total = sum(w.values())
+    p = {k: v / total for k, v in w.items()}
+    keep = {k for k in p if vals[k[0]][k[1]][k[2]] - top >= math.log(threshold)}
+    steps = [(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)
+             if 0 < abs(a) + abs(b) + abs(c) <= {6: 1, 18: 2, 26: 3}[connectivity]]  # fmt: skip
+    regions, seen = [], set()
+    for start in sorted(keep):
+        if start in seen:
+            continue
+        seen.add(start)
+        queue, members = [start], []
+        while queue:
+            v = queue.pop(0)
+            members.append(v)
+            for d in steps:
+                n = (v[0] + d[0], v[1] + d[1], v[2] + d[2])
+                if n in keep and n not in seen:
+                    seen.add(n)
+                    queue.append(n)
+        regions.append(members)
+    regions.sort(key=lambda r: -sum(p[v] for v in r))
+    out = {"n_modes": len(regions), "first_mass": sum(p[v] for v in regions[0])}
+    if len(regions) < 2:
+        return {**out, "second_mass": 0.0, "second_ratio": 0.0, "second_voxels": float("nan")}
+    peak = [max(r, key=lambda v: (p[v], [-c for c in v])) for r in regions[:2]]
+    return {
+        **out,
+        "second_mass": sum(p[v] for v in regions[1]),
+        "second_ratio": p[peak[1]] / max(p.values()),
+        "second_voxels": math.dist(peak[0], peak[1]),
+    }
+
+
+@pytest.mark.parametrize("connectivity", [6, 18, 26])
+def test_heatmap_modes_against_a_flood_fill(connectivity):
+    from uatorchrl.modules.signals import heatmap_modes
+
+    g = torch.Generator().manual_seed(connectivity)
+    grids = 4 * torch.randn(12, 6, 6, 6, generator=g)  # several modes at 0.1 of the peak
+    grids[0] = -30.0
+    grids[0, 2, 2, 2] = 0.0  # one mode
+    got = heatmap_modes(grids.reshape(3, 4, 6, 6, 6), threshold=0.1, connectivity=connectivity)
+    assert got["n_modes"].shape == (3, 4)
+    counts = []
+    for i, grid in enumerate(grids):
+        want = _flood_fill_modes(grid, 0.1, connectivity)
+        counts.append(want["n_modes"])
+        for k, v in want.items():
+            g_v = float(got[k].reshape(-1)[i])
+            if math.isnan(v):
+                assert math.isnan(g_v), (i, k)
+            else:
+                assert g_v == pytest.approx(v, rel=1e-5, abs=1e-6), (i, k, g_v, v)
+    assert 1 in counts and max(counts) >= 3  # the grids do cover one and several modes
+
+    # by hand: a sharp peak (logit 1) and a lower plateau of 8 voxels (logit 0) with more mass:
+    # the plateau is the first mode, the peak the second, 4 voxels from the plateau's first voxel
+    grid = torch.full((8, 8, 8), -30.0)
+    grid[0, 0, 0] = 1.0
+    grid[4:6, 4:6, 4:6] = 0.0
+    got = heatmap_modes(grid)
+    z = math.e + 8  # the normaliser, up to e**-31 terms
+    assert float(got["first_mass"]) == pytest.approx(8 / z)
+    assert float(got["second_mass"]) == pytest.approx(math.e / z)
+    assert float(got["second_ratio"]) == pytest.approx(1.0)  # the second holds the peak
+    assert float(got["second_voxels"]) == pytest.approx(math.dist((4, 4, 4), (0, 0, 0)))
+
+
+def test_head_shape_against_scipy_and_hand_values():
+    from uatorchrl.modules.signals import head_shape
+
+    g = torch.Generator().manual_seed(3)
+    rot = torch.randn(5, 3, 8, generator=g)
+    got = head_shape("rotation", rot)
+    p = torch.softmax(rot.double(), -1).numpy()
+    want_h = [sum(scipy_entropy(p[b, a]) for a in range(3)) for b in range(5)]
+    assert got["entropy"].tolist() == pytest.approx(want_h, rel=1e-5)
+    srt = np.sort(p, -1)
+    want_m = [min(srt[b, a, -1] - srt[b, a, -2] for a in range(3)) for b in range(5)]
+    assert got["margin"].tolist() == pytest.approx(want_m, abs=1e-6)
+    # a gripper at p = (0.8, 0.2): margin 0.6, entropy -0.8 ln 0.8 - 0.2 ln 0.2
+    grip = head_shape("gripper", torch.tensor([[math.log(4.0), 0.0]]))
+    assert float(grip["margin"]) == pytest.approx(0.6, abs=1e-6)
+    assert float(grip["entropy"]) == pytest.approx(-0.8 * math.log(0.8) - 0.2 * math.log(0.2))
+
+
+def test_shape_signals_are_opt_in_and_in_centimetres():
+    from uatorchrl.modules.signals import heatmap_modes
+
+    td = _td(batch=2)
+    plain = UncertaintySignals()(td.clone())
+    assert ("signals", "n_modes") not in plain.keys(True)
+    out = UncertaintySignals(shape=True)(td.clone())
+    modes = heatmap_modes(td["logits", "translation"])
+    assert torch.equal(out["signals", "n_modes"], modes["n_modes"])
+    voxel_cm = 60.0 / 6  # the scene is 60 cm wide on 6 voxels
+    want = modes["second_voxels"] * voxel_cm
+    assert torch.allclose(out["signals", "second_cm"], want, equal_nan=True)
+    for h in ("rotation", "gripper", "collision"):
+        assert ("signals", "margin", h) in out.keys(True)
+        assert ("signals", "head_entropy", h) in out.keys(True)
+    # the default columns are unchanged by the option
+    for k in plain["signals"].keys(True, True):
+        assert torch.allclose(plain["signals", k], out["signals", k], equal_nan=True), k
+    with pytest.raises(ValueError, match="threshold must be in"):
+        UncertaintySignals(shape=True, mode_threshold=0.0)
+    with pytest.raises(ValueError, match="connectivity must be 6, 18 or 26"):
+        UncertaintySignals(shape=True, mode_connectivity=8)
