@@ -15,8 +15,9 @@ logged episodes instead of new ones. It runs after the selector and writes, per 
   (:func:`heatmap_modes`: how many, the two heaviest one's mass, the second's peak against the
   first's and their distance in cm) and each discrete head's entropy and margin
   (:func:`head_shape`);
-* max_prob, entropy and the confidences from ``("scaled_logits", ...)`` under ``("signals", "calibrated", ...)``, when
-  a :class:`~uatorchrl.modules.temperature.TemperatureScaler` ran (``NaN`` otherwise), so a
+* max_prob, entropy and the confidences from ``("scaled_logits", ...)`` under
+  ``("signals", "calibrated", ...)``, when a
+  :class:`~uatorchrl.modules.temperature.TemperatureScaler` ran (``NaN`` otherwise), so a
   greedy episode logs the calibrated view too when a scaler is given;
 * with distractors in the scene (the keyframe env then labels its cloud's points,
   ``("observation", "point_cloud", "label")``: 1 task object, 2 distractor), for the argmax and
