@@ -14,6 +14,7 @@ nav:
       - The studies: results.md
       - Ten-task study: studies/ten-task.md
       - Under distractors: studies/distractors.md
+      - Tuned per task: studies/tuned.md
       - Six-task study: studies/six-task.md
       - Where and when they ran: studies/provenance.md
   - Study plan: study-plan.md
