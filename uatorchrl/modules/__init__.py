@@ -10,6 +10,7 @@ Examples:
 
 from uatorchrl.modules.actor import VoxelActor, VoxelActorConfig
 from uatorchrl.modules.decoder import KeyframeActionDecoder, decode_action, encode_action
+from uatorchrl.modules.ensemble_signals import EnsembleSignals
 from uatorchrl.modules.instruction import WordEmbeddingEncoder
 from uatorchrl.modules.per_task_selector import PerTaskSelector
 from uatorchrl.modules.selector import SelectorOutput, UncertaintyAwareSelector, select_voxel
@@ -24,6 +25,7 @@ from uatorchrl.modules.temperature import TemperatureScaler
 from uatorchrl.modules.voxelizer import Voxelizer, voxelize
 
 __all__ = [
+    "EnsembleSignals",
     "KeyframeActionDecoder",
     "PerTaskSelector",
     "SelectorOutput",
