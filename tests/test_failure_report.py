@@ -15,7 +15,7 @@ import torch
 from _logs import raw_lines
 from scipy.stats import beta
 from sklearn.linear_model import LogisticRegression
-from sklearn.metrics import roc_auc_score
+from sklearn.metrics import roc_auc_score, roc_curve
 from sklearn.preprocessing import StandardScaler
 
 from uatorchrl.calibration.selective import learn_then_test
@@ -201,6 +201,22 @@ def _fit_rows(calib, doc, feats):
     return ok, rows
 
 
+def _independent_predict(folders, doc, out):
+    """The success model refitted independently (StandardScaler + LogisticRegression, each
+    keyframe row weighing the same: the default weighting): ``(features, predict)``."""
+    feats = json.loads((out / "success_model.json").read_text())["features"]
+    X, y = [], []
+    ok, rows = _fit_rows(folders / "calib", doc, feats)
+    for key, frames in rows.items():
+        for _, x in frames:
+            X.append(x)
+            y.append(int(ok[key]))
+    X, y = np.array(X), np.array(y)
+    scaler = StandardScaler().fit(X)
+    clf = LogisticRegression(C=1.0, max_iter=1000).fit(scaler.transform(X), y)
+    return feats, lambda x: clf.predict_proba(scaler.transform(x))[:, 1]
+
+
 def test_model_and_aurocs_match_sklearn(report, folders):
     doc, out = report
     model = json.loads((out / "success_model.json").read_text())
@@ -246,11 +262,18 @@ def test_model_and_aurocs_match_sklearn(report, folders):
         assert (by_k[k]["n"], by_k[k]["n_failed"]) == (len(pairs), int(failed_k.sum()))
         assert by_k[k]["value"] == pytest.approx(roc_auc_score(failed_k, risk_k), abs=1e-6)
     assert by_k[0]["value"] == doc["auroc_first_keyframe"]["value"]
+    within = []
     for task in TASKS:  # per task, at the first keyframe
         m = np.array([k[0] == task for k in keys])
+        within.append(roc_auc_score(failed[m], first[m]))
         assert doc["per_task"][task]["auroc_first_keyframe"]["value"] == pytest.approx(
-            roc_auc_score(failed[m], first[m]), abs=1e-6
+            within[-1], abs=1e-6
         )
+    assert doc["auroc_first_keyframe_within_task"]["mean"] == pytest.approx(np.mean(within))
+    # TPR at FPR 10 %: sklearn's ROC points, the best TPR among those with FPR <= 0.1
+    for name, risk in (("first_keyframe", first), ("episode", worst)):
+        fpr, tpr, _ = roc_curve(failed, risk)
+        assert doc["tpr_at_fpr10"][name] == pytest.approx(tpr[fpr <= 0.1].max(), abs=1e-6)
     # ECE of P(success) at the first keyframe, 10 equal-width right-closed bins
     p, ok_ = 1.0 - first, ~failed
     edges = np.linspace(0.0, 1.0, 11)
@@ -511,6 +534,39 @@ def test_max_risk_threshold_matches_a_direct_call_on_the_max_risk(report, folder
                  "selective_risk=max"]) == 0  # fmt: skip
     doc = json.loads((out / "uncertainty.json").read_text())
     _check_thresholds_against_direct_calls(doc, out, folders, "max")
+    # where help comes: per test episode, the first keyframe whose risk passes the threshold
+    feats, predict = _independent_predict(folders, doc, out)
+    test = folders / "test"
+    fp = json.loads((test / "run.json").read_text())["fingerprints"][STRATEGY]
+    seqs: dict = {}
+    for line in raw_lines(test / KEYFRAMES_FILE):
+        r = json.loads(line)
+        if r["strategy"] == STRATEGY and r["fingerprint"] == fp:
+            risk = 1.0 - predict(np.array([[r[f] for f in feats]]))[0]
+            seqs.setdefault((r["task"], r["seed"]), []).append((r["keyframe"], risk))
+    failed = {}
+    for line in raw_lines(test / EPISODES_FILE):
+        r = json.loads(line)
+        if r["strategy"] == STRATEGY and r["fingerprint"] == fp:
+            failed[(r["task"], r["seed"])] = not r["success"]
+    checked = 0
+    for row in doc["selective"]:
+        if not row["valid"]:
+            assert row["test_help_keyframe_median"] is None
+            continue
+        thr = row["threshold"]
+        at = {k: next((kf for kf, x in sorted(v) if x > thr + 1e-9), None) for k, v in seqs.items()}
+        handed = [k for k, a in at.items() if a is not None]
+        assert row["test_help_keyframe_median"] == pytest.approx(
+            float(np.median([at[k] for k in handed]))
+        )
+        lost = [k for k in handed if failed[k]]
+        assert row["test_help_early_share_of_failures"] == pytest.approx(
+            np.mean([at[k] <= 1 for k in lost])
+        )
+        assert doc["help_keyframe"][f"{row['epsilon']:g}"] == row["test_help_keyframe_median"]
+        checked += 1
+    assert checked
     # and they are not the first-keyframe ones
     assert [r["threshold"] for r in doc["selective"]] != [
         r["threshold"] for r in doc_first["selective"]

@@ -352,6 +352,69 @@ def _auroc_entry(risk: np.ndarray, failed: np.ndarray, n_boot: int, seed: int) -
     return {"value": res.auroc, "ci95": ci if ci and None not in ci else None, **entry}
 
 
+def tpr_at_fpr(risk: Any, failed: Any, fpr: float = 0.10) -> float | None:
+    """The share of failures flagged when at most ``fpr`` of the successes are.
+
+    An episode is flagged when its risk is at or above a threshold; of the thresholds whose
+    false-alarm rate (flagged successes over successes) is at most ``fpr``, the one that flags
+    the most failures. ``None`` with one outcome only.
+
+    Examples:
+        >>> risk, failed = [0.9, 0.8, 0.7, 0.3, 0.2], [True, True, False, True, False]
+        >>> tpr_at_fpr(risk, failed, fpr=0.0), tpr_at_fpr(risk, failed, fpr=0.5)
+        (0.6666666666666666, 1.0)
+    """
+    r = np.asarray(risk, dtype=np.float64)
+    f = np.asarray(failed, dtype=bool)
+    n_pos, n_neg = int(f.sum()), int((~f).sum())
+    if n_pos == 0 or n_neg == 0:
+        return None
+    order = np.argsort(-r, kind="stable")
+    r, f = r[order], f[order]
+    tp, fp = np.cumsum(f), np.cumsum(~f)
+    last = np.r_[r[1:] != r[:-1], True]  # a threshold flags every tie at once
+    ok = last & (fp <= fpr * n_neg + 1e-12)
+    return float(tp[ok].max() / n_pos) if ok.any() else 0.0
+
+
+def help_keyframes(
+    sequences: Sequence[tuple[np.ndarray, np.ndarray]], threshold: float, rule: str = "max"
+) -> np.ndarray:
+    """Per episode, the keyframe at which a help request with ``threshold`` hands over
+    (``-1``: accepted). ``"max"``: the first keyframe whose risk exceeds the threshold (the
+    episode is accepted iff its largest risk is at most it); ``"first"``: keyframe 0's risk
+    decides at keyframe 0.
+
+    Examples:
+        >>> seqs = [(np.array([0.1, 0.5, 0.2]), np.array([0, 1, 2])),
+        ...         (np.array([0.6]), np.array([0]))]
+        >>> help_keyframes(seqs, 0.3).tolist(), help_keyframes(seqs, 0.3, "first").tolist()
+        ([1, 0], [-1, 0])
+    """
+    out = np.full(len(sequences), -1, dtype=np.int64)
+    for i, (risk, frames) in enumerate(sequences):
+        over = np.flatnonzero(risk[:1] > threshold if rule == "first" else risk > threshold)
+        if over.size:
+            out[i] = int(frames[over[0]])
+    return out
+
+
+def _help_part(sc: _Scored, threshold: float | None, rule: str) -> dict[str, Any]:
+    """When the certified threshold hands over on the test episodes: the median keyframe, and
+    the share of the handed-over failures flagged at keyframe 0 or 1."""
+    if threshold is None or not np.isfinite(threshold) or not sc.sequences:
+        return {"test_help_keyframe_median": None, "test_help_early_share_of_failures": None}
+    at = help_keyframes(sc.sequences, threshold, rule)
+    handed = at >= 0
+    failed = handed & sc.failed
+    return {
+        "test_help_keyframe_median": float(np.median(at[handed])) if handed.any() else None,
+        "test_help_early_share_of_failures": float((at[failed] <= 1).mean())
+        if failed.any()
+        else None,
+    }
+
+
 def _task_prior(episodes: Sequence[Mapping[str, Any]]) -> dict[str | None, float]:
     """Per task, its success rate ``(k + 1) / (n + 2)`` over ``episodes``; ``None``: over all
     (for a task the episodes lack)."""
@@ -390,6 +453,8 @@ class _Scored:
     tasks: list[str]
     # keyframe k -> (risk at k, failed) of the episodes that reached keyframe k
     by_keyframe: dict[int, tuple[np.ndarray, np.ndarray]]
+    # per episode, its risks in keyframe order and their keyframe indices
+    sequences: tuple[tuple[np.ndarray, np.ndarray], ...] = ()
 
 
 def _score(model, rollouts: Rollouts, keep: np.ndarray | None = None) -> _Scored:
@@ -404,12 +469,19 @@ def _score(model, rollouts: Rollouts, keep: np.ndarray | None = None) -> _Scored
     for k in np.unique(frames):
         at = frames == k  # one row per episode and keyframe
         by_keyframe[int(k)] = (risk[at], failed[np.asarray(data.groups)[at]])
+    groups = np.asarray(data.groups)
+    sequences = []
+    for g in range(len(data.episodes)):
+        at = np.flatnonzero(groups == g)
+        order = at[np.argsort(frames[at], kind="stable")]
+        sequences.append((risk[order], frames[order]))
     return _Scored(
         first=episode_risk(risk, data.groups, data.keyframe, how="first"),
         max=episode_risk(risk, data.groups, data.keyframe, how="max"),
         failed=failed,
         tasks=[e[0] for e in data.episodes],
         by_keyframe=by_keyframe,
+        sequences=tuple(sequences),
     )
 
 
@@ -769,6 +841,7 @@ def failure_report(
             "test_n_accepted": ev.n_accepted,
             "test_n_failed": ev.n_failed,
             "test_failure_rate_all": ev.failure_rate_all,
+            **_help_part(te, res.threshold if res.valid else None, selective_risk),
         }
         selective.append(_selective_row(eps, delta, res, test_part, png.name if figures else None))
 
@@ -789,8 +862,20 @@ def failure_report(
             "auroc_first_keyframe": _auroc_entry(te.first[m], te.failed[m], bootstrap, seed),
             "auroc_episode": _auroc_entry(te.max[m], te.failed[m], bootstrap, seed),
         }
+    within = {t: r["auroc_first_keyframe"]["value"] for t, r in per_task.items()}
+    defined = [v for v in within.values() if v is not None]
     doc: dict[str, Any] = {
         "auroc_first_keyframe": _auroc_entry(te.first, te.failed, bootstrap, seed),
+        # within each task the task prior cannot help: the mean over tasks of their AUROCs
+        "auroc_first_keyframe_within_task": {
+            "mean": float(np.mean(defined)) if defined else None,
+            "per_task": within,
+        },
+        "tpr_at_fpr10": {
+            "first_keyframe": tpr_at_fpr(te.first, te.failed, 0.10),
+            "episode": tpr_at_fpr(te.max, te.failed, 0.10),
+        },
+        "help_keyframe": {f"{r['epsilon']:g}": r["test_help_keyframe_median"] for r in selective},
         "auroc_episode": _auroc_entry(te.max, te.failed, bootstrap, seed),
         "auroc_by_keyframe": [
             {"keyframe": k, **_auroc_entry(r, f, bootstrap, seed)}
@@ -1353,6 +1438,10 @@ def _markdown(doc: Mapping[str, Any]) -> str:
         "| measure | value |",
         "|---|---|",
         f"| AUROC, first keyframe | {_auc(doc['auroc_first_keyframe'])} |",
+        f"| AUROC, first keyframe, within each task (mean over tasks) | "
+        f"{_f((doc.get('auroc_first_keyframe_within_task') or {}).get('mean'))} |",
+        f"| TPR at FPR 10 %, first keyframe | "
+        f"{_f((doc.get('tpr_at_fpr10') or {}).get('first_keyframe'))} |",
         f"| AUROC, episode (max risk) | {_auc(doc['auroc_episode'])} |",
         f"| ECE of P(success), first keyframe ({s['bins']} bins) | {_f(doc['success_ece'])} |",
         "",
@@ -1374,8 +1463,9 @@ def _markdown(doc: Mapping[str, Any]) -> str:
         f"{s['selective_risk']} risk)",
         "",
         "| epsilon | threshold | certified | calib accepted | test accepted | "
-        "test failure rate among accepted [95 % CI] |",
-        "|---:|---:|---|---:|---:|---|",
+        "test failure rate among accepted [95 % CI] | help keyframe (median) | "
+        "handed-over failures flagged at keyframe 0-1 |",
+        "|---:|---:|---|---:|---:|---|---:|---:|",
     ]
     for r in doc["selective"]:
         ci = r["test_failure_rate_accepted_ci95"]
@@ -1384,7 +1474,8 @@ def _markdown(doc: Mapping[str, Any]) -> str:
             f"{_f(r['calib_accepted_share'])} | {_f(r['test_accepted_share'])} | "
             f"{_f(r['test_failure_rate_accepted'])}"
             + (f" [{_f(ci[0])}, {_f(ci[1])}]" if ci else "")
-            + " |"
+            + f" | {_f(r.get('test_help_keyframe_median'))} | "
+            f"{_f(r.get('test_help_early_share_of_failures'))} |"
         )
     lines += [
         "",
