@@ -22,6 +22,7 @@ from uatorchrl.modules.success_predictor import (
     save_success_model,
 )
 from uatorchrl.modules.temperature import TemperatureScaler
+from uatorchrl.modules.tta_signals import TTASignals
 from uatorchrl.modules.voxelizer import Voxelizer, voxelize
 
 __all__ = [
@@ -31,6 +32,7 @@ __all__ = [
     "SelectorOutput",
     "SuccessModel",
     "SuccessPredictor",
+    "TTASignals",
     "TemperatureScaler",
     "UncertaintyAwareSelector",
     "VoxelActor",
