@@ -48,3 +48,78 @@ def test_first_keyframes_come_back_with_the_extra_signals(tmp_path, pickcube_env
         first_keyframe_signals(temps, rollouts, "ua-calibrated", out)
     with pytest.raises(ValueError, match="has no ua-uncalibrated episodes"):
         first_keyframe_signals(ckpt, rollouts, "ua-uncalibrated", out)
+
+
+def _synthetic_rows(n_per_task: int, seed: int) -> list[dict]:
+    """Three tasks of base rates 0.2 / 0.5 / 0.8; within a task, success follows one signal
+    (the ensemble's divergence), the heatmap's columns are noise."""
+    import numpy as np
+
+    from uatorchrl.studies.first_keyframe import FEATURE_SETS
+
+    rng = np.random.default_rng(seed)
+    rows = []
+    for t, base in (("A", -1.4), ("B", 0.0), ("C", 1.4)):
+        for i in range(n_per_task):
+            js = rng.normal()
+            row = {"task": t, "seed": i, **{f: float(rng.normal()) for f in FEATURE_SETS["all"]}}
+            row["ensemble/js_translation"] = float(js)
+            row["second_cm"] = None if i % 7 == 0 else row["second_cm"]  # undefined on some
+            row["success"] = bool(rng.uniform() < 1 / (1 + np.exp(-(base - 2.0 * js))))
+            rows.append(row)
+    return rows
+
+
+def test_first_keyframe_report_against_a_hand_refit():
+    import numpy as np
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.metrics import log_loss, roc_auc_score, roc_curve
+    from sklearn.preprocessing import StandardScaler
+
+    from uatorchrl.studies.first_keyframe import FEATURE_SETS, first_keyframe_report
+
+    calib, test = _synthetic_rows(120, 0), _synthetic_rows(200, 1)
+    sets = {k: FEATURE_SETS[k] for k in ("heatmap", "heatmap+ensemble", "all")}
+    doc = first_keyframe_report(calib, test, feature_sets=sets, Cs=(0.01, 1.0))
+    by = {(r["name"], r["task_prior"]): r for r in doc["rows"]}
+    assert len(by) == 6 and doc["calib_episodes"] == 360
+    # the signal that carries success within a task is found; the noise is not
+    assert by["heatmap+ensemble", False]["auroc_within_task"]["mean"] > 0.75
+    assert abs(by["heatmap", False]["auroc_within_task"]["mean"] - 0.5) < 0.1
+    assert by["heatmap", True]["auroc"] > by["heatmap", False]["auroc"] + 0.1  # the prior helps
+    # by hand: the CV choice of C, the refit and its test numbers
+    r = by["heatmap+ensemble", False]
+    feats = list(FEATURE_SETS["heatmap+ensemble"])
+    calib = sorted(calib, key=lambda x: (x["task"], x["seed"]))
+
+    def matrix(rows, fill=None):
+        x = np.array([[np.nan if q[f] is None else q[f] for f in feats] for q in rows], float)
+        fill = np.nanmean(x, 0) if fill is None else fill
+        return np.where(np.isnan(x), fill, x), fill
+
+    xc, fill = matrix(calib)
+    xt, _ = matrix(test, fill)
+    yc = np.array([q["success"] for q in calib], int)
+    folds = np.arange(len(calib)) % 5
+    losses = []
+    for c in (0.01, 1.0):
+        p = np.zeros(len(calib))
+        for i in range(5):
+            s = StandardScaler().fit(xc[folds != i])
+            m = LogisticRegression(C=c, max_iter=2000).fit(s.transform(xc[folds != i]),
+                                                           yc[folds != i])  # fmt: skip
+            p[folds == i] = m.predict_proba(s.transform(xc[folds == i]))[:, 1]
+        losses.append(log_loss(yc, p))
+    assert r["C"] == (0.01, 1.0)[int(np.argmin(losses))]
+    assert r["cv_log_loss"] == pytest.approx(min(losses), rel=1e-6)
+    s = StandardScaler().fit(xc)
+    m = LogisticRegression(C=r["C"], max_iter=2000).fit(s.transform(xc), yc)
+    risk = 1 - m.predict_proba(s.transform(xt))[:, 1]
+    failed = np.array([not q["success"] for q in test])
+    assert r["auroc"] == pytest.approx(roc_auc_score(failed, risk), abs=1e-9)
+    tasks = np.array([q["task"] for q in test])
+    for t in "ABC":
+        want = roc_auc_score(failed[tasks == t], risk[tasks == t])
+        assert r["auroc_within_task"]["per_task"][t] == pytest.approx(want, abs=1e-9)
+    fpr, tpr, _ = roc_curve(failed, risk)
+    assert r["tpr_at_fpr10"] == pytest.approx(tpr[fpr <= 0.1].max(), abs=1e-9)

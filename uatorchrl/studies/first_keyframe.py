@@ -26,6 +26,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from tensordict import TensorDict
 
@@ -36,7 +37,7 @@ from uatorchrl.evaluation.store import (
     read_keyframes,
 )
 
-__all__ = ["FIRST_KEYFRAME_FILE", "first_keyframe_signals"]
+__all__ = ["FEATURE_SETS", "FIRST_KEYFRAME_FILE", "first_keyframe_report", "first_keyframe_signals"]
 
 FIRST_KEYFRAME_FILE = "first_keyframe.jsonl"
 
@@ -158,6 +159,7 @@ def first_keyframe_signals(
                 name = "/".join((key,) if isinstance(key, str) else key)
                 v = float(sig.get(key))
                 row[name] = None if v != v else v  # NaN -> null
+            row["neighbourhood_score"] = float(td.get("neighbourhood_score"))
             row["chosen_voxel"] = td.get(("action_index", "translation")).tolist()
             ref = logged.get((r["task"], r["seed"]))
             row["matches_log"] = ref is not None and (
@@ -176,3 +178,135 @@ def _read_rows(path: Path) -> list[dict[str, Any]]:
     from uatorchrl.evaluation.store import _read_jsonl
 
     return _read_jsonl(path)
+
+
+_HEATMAP = (
+    "calibrated/max_prob",
+    "calibrated/entropy",
+    "neighbourhood_score",
+    "calibrated/confidence/rotation",
+    "calibrated/confidence/gripper",
+    "calibrated/confidence/collision",
+)
+_SHAPE = (
+    "n_modes", "first_mass", "second_mass", "second_ratio", "second_cm",
+    "head_entropy/rotation", "margin/rotation", "margin/gripper", "margin/collision",
+)  # fmt: skip
+_ENSEMBLE = (
+    "ensemble/argmax_spread_cm", "ensemble/js_translation", "ensemble/rotation_agreement",
+    "ensemble/gripper_agreement",
+)  # fmt: skip
+_TTA = ("tta/spread_cm", "tta/js_translation", "tta/gripper_agreement")
+
+FEATURE_SETS: dict[str, tuple[str, ...]] = {
+    "heatmap": _HEATMAP,
+    "heatmap+shape": _HEATMAP + _SHAPE,
+    "heatmap+ensemble": _HEATMAP + _ENSEMBLE,
+    "heatmap+tta": _HEATMAP + _TTA,
+    "all": _HEATMAP + _SHAPE + _ENSEMBLE + _TTA,
+}
+"""The first-keyframe predictors compared: today's heatmap signals (the keyframe index is 0
+here), and each kind of new signal added to them."""
+
+TASK_PRIOR = "task_prior"
+
+
+def _matrix(rows, features, fill: np.ndarray | None = None):
+    x = np.array([[np.nan if r.get(f) is None else float(r[f]) for f in features] for r in rows])
+    if fill is None:  # the calib means; a signal undefined on a row (one mode: no distance)
+        fill = np.array([np.nanmean(c) if np.isfinite(c).any() else 0.0 for c in x.T])
+    return np.where(np.isnan(x), fill, x), fill
+
+
+def first_keyframe_report(
+    calib: Sequence[dict[str, Any]],
+    test: Sequence[dict[str, Any]],
+    *,
+    feature_sets: dict[str, Sequence[str]] | None = None,
+    Cs: Sequence[float] = (0.01, 0.1, 1.0, 10.0),
+    folds: int = 5,
+) -> dict[str, Any]:
+    """Predict failure before the first move from first-keyframe rows: fitted on ``calib``
+    only, judged on ``test``.
+
+    For each feature set, with and without the task prior (the task's calib success rate
+    ``(k + 1) / (n + 2)``): ``C`` of a standardised L2 logistic regression chosen by
+    ``folds``-fold cross-validation on calib (pooled out-of-fold log loss; fold ``i`` holds the
+    sorted ``(task, seed)`` ids ``i::folds``), refitted on all calib rows, then on test: the
+    pooled AUROC of the failure risk, the AUROC within each task and their mean (where the task
+    prior cannot help), and the TPR at 10 % FPR. A missing value (a signal undefined on a row)
+    is the column's calib mean.
+
+    Args:
+        calib, test: rows of :func:`first_keyframe_signals` (``task``, ``success`` and the
+            signal columns).
+        feature_sets: name -> columns (default :data:`FEATURE_SETS`).
+        Cs, folds: the cross-validation grid and folds.
+
+    Returns:
+        ``{"rows": [{"name", "features", "task_prior", "C", "cv_log_loss", "auroc",
+        "auroc_within_task": {"mean", "per_task"}, "tpr_at_fpr10"}], "calib_episodes",
+        "test_episodes"}``.
+    """
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.metrics import log_loss
+    from sklearn.preprocessing import StandardScaler
+
+    from uatorchrl.modules.success_predictor import auroc
+    from uatorchrl.studies.failure_report import tpr_at_fpr
+
+    sets = dict(feature_sets or FEATURE_SETS)
+    calib = sorted(calib, key=lambda r: (r["task"], r["seed"]))
+    y_c = np.array([int(r["success"]) for r in calib])
+    failed_t = np.array([not r["success"] for r in test])
+    tasks_t = np.array([r["task"] for r in test])
+    prior: dict[str, float] = {}
+    for t in sorted({r["task"] for r in calib}):
+        ys = y_c[[r["task"] == t for r in calib]]
+        prior[t] = (ys.sum() + 1) / (len(ys) + 2)
+    overall = (y_c.sum() + 1) / (len(y_c) + 2)
+    fold_of = np.arange(len(calib)) % folds
+
+    def fit(x, y, c):
+        sc = StandardScaler().fit(x)
+        return sc, LogisticRegression(C=c, max_iter=2000).fit(sc.transform(x), y)
+
+    out = []
+    for name, feats in sets.items():
+        for with_prior in (False, True):
+            x_c, fill = _matrix(calib, feats)
+            x_t, _ = _matrix(test, feats, fill)
+            if with_prior:
+                x_c = np.c_[x_c, [prior[r["task"]] for r in calib]]
+                x_t = np.c_[x_t, [prior.get(r["task"], overall) for r in test]]
+            losses = []
+            for c in Cs:
+                p = np.empty(len(calib))
+                for i in range(folds):
+                    tr, te = fold_of != i, fold_of == i
+                    sc, m = fit(x_c[tr], y_c[tr], c)
+                    p[te] = m.predict_proba(sc.transform(x_c[te]))[:, 1]
+                losses.append(log_loss(y_c, np.clip(p, 1e-12, 1 - 1e-12), labels=[0, 1]))
+            best = int(np.argmin(losses))  # ties: the smaller C (the list's order)
+            sc, m = fit(x_c, y_c, Cs[best])
+            risk = 1.0 - m.predict_proba(sc.transform(x_t))[:, 1]
+            within = {}
+            for t in sorted(set(tasks_t)):
+                sel = tasks_t == t
+                f = failed_t[sel]
+                within[t] = None if f.all() or not f.any() else auroc(risk[sel], f).auroc
+            defined = [v for v in within.values() if v is not None]
+            out.append({
+                "name": name,
+                "features": list(feats) + ([TASK_PRIOR] if with_prior else []),
+                "task_prior": with_prior,
+                "C": Cs[best],
+                "cv_log_loss": float(losses[best]),
+                "auroc": auroc(risk, failed_t).auroc,
+                "auroc_within_task": {
+                    "mean": float(np.mean(defined)) if defined else None,
+                    "per_task": within,
+                },
+                "tpr_at_fpr10": tpr_at_fpr(risk, failed_t, 0.10),
+            })  # fmt: skip
+    return {"rows": out, "calib_episodes": len(calib), "test_episodes": len(test)}
