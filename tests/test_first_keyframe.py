@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 
 import pytest
+import torch
 from _tiny_policy import tiny_policy_files
 
 from uatorchrl.cli import run
@@ -28,7 +29,7 @@ def test_first_keyframes_come_back_with_the_extra_signals(tmp_path, pickcube_env
     assert run("evaluate", args) == 0
     out = tmp_path / "first"
     path = first_keyframe_signals(ckpt, rollouts, "ua-calibrated", out, snapshots=[ckpt],
-                                  tta_draws=2)  # fmt: skip
+                                  tta_draws=2, privileged=True)  # fmt: skip
     rows = [json.loads(x) for x in log_lines(path)]
     assert sorted(r["seed"] for r in rows) == [2_000_000, 2_000_001]
     episodes = {json.loads(x)["seed"]: json.loads(x) for x in log_lines(rollouts / "episodes.jsonl")
@@ -41,6 +42,18 @@ def test_first_keyframes_come_back_with_the_extra_signals(tmp_path, pickcube_env
             assert col in r, col
         # the snapshot is the deployed checkpoint itself
         assert r["ensemble/argmax_spread_cm"] == 0.0 and r["ensemble/gripper_agreement"] == 1.0
+    # privileged: the expert's first keyframe target against the chosen voxel's centre, by hand
+    from uatorchrl.data.recorder import record_expert_episode
+
+    for r in rows:
+        ep = record_expert_episode(pickcube_env, r["seed"])
+        target = ep.keyframes[0]["action"][:3].double()
+        bounds = torch.tensor(pickcube_env.spec_task.scene_bounds, dtype=torch.float64)
+        size = (bounds[3:] - bounds[:3]) / 8  # the tiny actor's 8 voxels
+        centre = bounds[:3] + (torch.tensor(r["chosen_voxel"], dtype=torch.float64) + 0.5) * size
+        want = float(100 * (centre - target).norm())
+        assert r["privileged/expert_distance_cm"] == pytest.approx(want, rel=1e-6)
+        assert r["privileged/expert_success"] == ep.success
     # resumed: nothing to add
     first_keyframe_signals(ckpt, rollouts, "ua-calibrated", out, snapshots=[ckpt], tta_draws=2)
     assert len(log_lines(out / FIRST_KEYFRAME_FILE)) == 2

@@ -86,6 +86,7 @@ def first_keyframe_signals(
     tta_draws: int = 4,
     tasks: Sequence[str] | None = None,
     limit: int | None = None,
+    privileged: bool = False,
 ) -> Path:
     """Append the first-keyframe signals of ``strategy``'s episodes in ``folder`` to
     ``<out>/first_keyframe.jsonl`` (see the module docstring); returns that path.
@@ -100,6 +101,12 @@ def first_keyframe_signals(
         snapshots: policy files of training snapshots for the ensemble signals (none: skipped).
         tta_draws: test-time augmentation draws (0: skipped).
         tasks: only these tasks; limit: at most this many episodes per task (in seed order).
+        privileged: also run the task's expert (motion planning) on the seed and log what no
+            deployed policy sees: ``"privileged/expert_distance_cm"`` and
+            ``"privileged/argmax_expert_distance_cm"`` (from the expert's first keyframe
+            position to the centre of the chosen and of the argmax voxel) and
+            ``"privileged/expert_success"``; a predictor on them bounds what the observation's
+            signals can reach (an expert episode costs several seconds).
 
     Raises:
         ValueError: a checkpoint other than the run's, or a strategy the run did not play.
@@ -161,6 +168,8 @@ def first_keyframe_signals(
                 row[name] = None if v != v else v  # NaN -> null
             row["neighbourhood_score"] = float(td.get("neighbourhood_score"))
             row["chosen_voxel"] = td.get(("action_index", "translation")).tolist()
+            if privileged:
+                row.update(_privileged(env, r["seed"], td))
             ref = logged.get((r["task"], r["seed"]))
             row["matches_log"] = ref is not None and (
                 abs(ref["max_prob"] - row["max_prob"]) <= 1e-6
@@ -172,6 +181,32 @@ def first_keyframe_signals(
         if env is not None:
             env.close()
     return path
+
+
+def _voxel_centre(index: torch.Tensor, bounds: torch.Tensor, v: int) -> torch.Tensor:
+    lo, hi = bounds[:3].double(), bounds[3:].double()
+    return lo + (index.double() + 0.5) * (hi - lo) / v
+
+
+def _privileged(env, seed: int, td) -> dict[str, Any]:
+    """The expert's first keyframe against the policy's voxels (see ``privileged``)."""
+    from uatorchrl.data.recorder import record_expert_episode
+
+    bounds = td.get(("observation", "scene_bounds")).reshape(6)
+    v = int(td.get(("logits", "translation")).shape[-1])
+    chosen = _voxel_centre(td.get(("action_index", "translation")).reshape(3), bounds, v)
+    argmax = _voxel_centre(td.get(("action_index", "greedy_translation")).reshape(3), bounds, v)
+    ep = record_expert_episode(env, seed)
+    if not ep.keyframes:
+        return {"privileged/expert_distance_cm": None,
+                "privileged/argmax_expert_distance_cm": None,
+                "privileged/expert_success": bool(ep.success)}  # fmt: skip
+    target = ep.keyframes[0]["action"][:3].double()
+    return {
+        "privileged/expert_distance_cm": float(100 * (chosen - target).norm()),
+        "privileged/argmax_expert_distance_cm": float(100 * (argmax - target).norm()),
+        "privileged/expert_success": bool(ep.success),
+    }
 
 
 def _read_rows(path: Path) -> list[dict[str, Any]]:
@@ -198,15 +233,19 @@ _ENSEMBLE = (
 )  # fmt: skip
 _TTA = ("tta/spread_cm", "tta/js_translation", "tta/gripper_agreement")
 
+_PRIVILEGED = ("privileged/expert_distance_cm", "privileged/argmax_expert_distance_cm")
+
 FEATURE_SETS: dict[str, tuple[str, ...]] = {
     "heatmap": _HEATMAP,
     "heatmap+shape": _HEATMAP + _SHAPE,
     "heatmap+ensemble": _HEATMAP + _ENSEMBLE,
     "heatmap+tta": _HEATMAP + _TTA,
     "all": _HEATMAP + _SHAPE + _ENSEMBLE + _TTA,
+    "privileged": _HEATMAP + _PRIVILEGED,
 }
 """The first-keyframe predictors compared: today's heatmap signals (the keyframe index is 0
-here), and each kind of new signal added to them."""
+here), each kind of new signal added to them, and the privileged reference (the distance from
+the expert's first target; rows of ``first_keyframe_signals(..., privileged=True)``)."""
 
 TASK_PRIOR = "task_prior"
 
