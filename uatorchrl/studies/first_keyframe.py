@@ -10,8 +10,9 @@ episode's seed, runs the run's own deployed policy (rebuilt from its ``run.json`
 :class:`~uatorchrl.modules.tta_signals.TTASignals`, and appends one row per episode to
 ``<out>/first_keyframe.jsonl``: task, seed, the episode's logged outcome, and every signal. Rows
 already there are skipped (an interrupted run resumes). Each row also checks itself: the
-regenerated keyframe's ``max_prob`` and chosen voxel must equal those the episode logged at its
-keyframe 0 (``"matches_log"``), or the observation was not the episode's.
+regenerated keyframe's chosen voxel must equal the one the episode logged at its keyframe 0 and
+its ``max_prob`` agree to 1e-4 (float32 forwards in another process differ by ~1e-6)
+(``"matches_log"``), or the observation was not the episode's.
 
 Examples:
     >>> from uatorchrl.studies.first_keyframe import first_keyframe_signals
@@ -172,7 +173,9 @@ def first_keyframe_signals(
                 row.update(_privileged(env, r["seed"], td))
             ref = logged.get((r["task"], r["seed"]))
             row["matches_log"] = ref is not None and (
-                abs(ref["max_prob"] - row["max_prob"]) <= 1e-6
+                # float32 forwards in another process differ by ~1e-6 (measured up to 2e-6 on
+                # the study's rollouts); another observation moves it far more
+                abs(ref["max_prob"] - row["max_prob"]) <= 1e-4 * max(1.0, ref["max_prob"])
                 and list(ref["chosen_voxel"]) == row["chosen_voxel"]
             )
             log.write(row)
