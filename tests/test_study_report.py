@@ -527,3 +527,31 @@ def test_a_tuned_study_carries_each_task_s_profile_and_its_evidence(folders, tmp
     DeploymentProfile({TASKS[0]: entries[TASKS[0]]}).save(tmp_path / "short.json")
     assert main([*base, f"profile={tmp_path / 'short.json'}"]) == 2
     assert f"has no entry for ['{TASKS[1]}'" in capsys.readouterr().err
+
+
+def test_a_folder_two_evaluations_filled_keeps_both_arms(tmp_path):
+    # three strategies on the first 20 seeds, then two of them on all 40 (the third study's
+    # layout): the second run.json keeps the first's settings, so every arm stays readable
+    first = _draw([0.5, 0.7, 0.3], 1)
+    _folder(tmp_path, {"greedy": first, "ua-calibrated": first, "ua-uncalibrated": first},
+            seeds=SEEDS[:20])  # fmt: skip
+    _folder(tmp_path, {"greedy": first, "ua-calibrated": first}, seeds=SEEDS)
+    from uatorchrl.evaluation.store import run_configs
+    from uatorchrl.studies.study_report import load_arm
+
+    cfgs = run_configs(tmp_path)
+    assert [c["strategies"] for c in cfgs] == [
+        ["greedy", "ua-calibrated"],
+        ["greedy", "ua-calibrated", "ua-uncalibrated"],
+    ]
+    greedy, _ = load_arm(tmp_path, "greedy")
+    uncal, run = load_arm(tmp_path, "ua-uncalibrated")
+    assert len(greedy) == 3 * 40 and len(uncal) == 3 * 20 and len(run["seeds"]) == 20
+    # a later run that covers the earlier one's episodes (every strategy, its seeds) drops it
+    _folder(tmp_path, {"greedy": first, "ua-calibrated": first, "ua-uncalibrated": first})
+    assert [c["strategies"] for c in run_configs(tmp_path)] == [
+        ["greedy", "ua-calibrated", "ua-uncalibrated"]
+    ]
+    # another checkpoint: its fingerprints differ, so the earlier settings stay
+    _folder(tmp_path, {"greedy": first}, sha="ef" * 32)
+    assert len(run_configs(tmp_path)) == 2

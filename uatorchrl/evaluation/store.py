@@ -143,7 +143,14 @@ def _prints(run: dict[str, Any]) -> dict[tuple[str, str], str]:
 def write_run_file(out: Path, run: dict[str, Any]) -> None:
     """``<out>/run.json``: the resolved settings and the strategies' fingerprints (atomic):
     ``{strategy: fingerprint}``, or ``{strategy: {task: fingerprint}}`` where they differ by
-    task (a deployment profile)."""
+    task (a deployment profile).
+
+    A folder that several evaluations fill (e.g. three strategies on 100 seeds, then two of
+    them on 200) keeps the settings of every earlier one that the new one does not cover (a
+    strategy it does not run, another fingerprint, seeds beyond its own) under ``"earlier"``,
+    newest first: :func:`run_configs` reads them back, so each strategy's episodes stay
+    readable after the next command.
+    """
     out.mkdir(parents=True, exist_ok=True)
     tmp = out / (RUN_FILE + ".tmp")
     prints: dict[str, Any] = {}
@@ -152,8 +159,53 @@ def write_run_file(out: Path, run: dict[str, Any]) -> None:
     prints = {
         s: next(iter(v.values())) if len(set(v.values())) == 1 else v for s, v in prints.items()
     }
-    tmp.write_text(json.dumps({"fingerprints": prints, "config": run}, indent=1, default=str))
+    doc: dict[str, Any] = {"fingerprints": prints, "config": run}
+    earlier = _earlier(out / RUN_FILE, run)
+    if earlier:
+        doc["earlier"] = earlier
+    tmp.write_text(json.dumps(doc, indent=1, default=str))
     os.replace(tmp, out / RUN_FILE)
+
+
+def _covers(new: dict[str, Any], old: dict[str, Any]) -> bool:
+    """Whether ``new`` reads every episode ``old`` did: each of its strategy-task fingerprints,
+    on a superset of its seeds."""
+    try:
+        mine = _prints(new)
+        theirs = _prints(old)
+    except (KeyError, TypeError):
+        return False
+    return set(old["seeds"]) <= set(new["seeds"]) and all(
+        mine.get(k) == v for k, v in theirs.items()
+    )
+
+
+def _earlier(path: Path, run: dict[str, Any]) -> list[dict[str, Any]]:
+    """The settings an existing ``run.json`` holds that ``run`` does not cover, newest first."""
+    try:
+        prev = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return []
+    if not isinstance(prev, dict) or not isinstance(prev.get("config"), dict):
+        return []
+    out, seen = [], set()
+    for cfg in [prev["config"], *prev.get("earlier", [])]:
+        key = json.dumps(cfg, sort_keys=True, default=str)
+        if key in seen or _covers(run, cfg):
+            continue
+        seen.add(key)
+        out.append(cfg)
+    return out
+
+
+def run_configs(out: Path) -> list[dict[str, Any]]:
+    """The settings of ``<out>/run.json``: the latest evaluation's, then the earlier ones it did
+    not cover (:func:`write_run_file`), newest first; ``[]`` without a run file."""
+    path = Path(out) / RUN_FILE
+    if not path.is_file():
+        return []
+    doc = json.loads(path.read_text())
+    return [doc["config"], *doc.get("earlier", [])]
 
 
 def current_rows(run: dict[str, Any], rows: list[dict[str, Any]]) -> list[dict[str, Any]]:

@@ -49,6 +49,7 @@ from uatorchrl.evaluation.store import (
     log_files,
     read_episodes,
     read_keyframes,
+    run_configs,
 )
 from uatorchrl.machine import machine_summary
 from uatorchrl.shipped import check_writable
@@ -135,6 +136,9 @@ def load_arm(folder: str | os.PathLike, strategy: str) -> tuple[Arm, dict[str, A
     """
     folder = Path(folder)
     run = _run_config(folder)
+    # the latest evaluation that ran the strategy (a folder several commands filled keeps the
+    # earlier ones' settings: store.write_run_file)
+    run = next((c for c in run_configs(folder) if strategy in c.get("strategies", [])), run)
     if strategy not in run.get("strategies", []):
         raise ConfigError(
             f"{folder} ran the strategies {run.get('strategies')}, not {strategy!r}: name the "
