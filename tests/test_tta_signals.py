@@ -89,6 +89,12 @@ def test_an_actor_that_follows_the_scene_barely_spreads_and_a_constant_one_does(
     assert float(s_follow["gripper_agreement"]) == 1.0
 
     const = TTASignals(Voxelizer(voxels=V), Constant(), draws=6, seed=3)
+    td = _scene(FollowsTheCloud())  # the deployed logits: the scene-following actor's
+    before = td.clone()
+    s_const = const(td)["signals", "tta"]
+    # the draws' clouds and logits stay out of the deployed tensordict
+    for key in (("logits", "translation"), ("observation", "point_cloud", "xyz"), "voxel_grid"):
+        assert torch.equal(td[key], before[key]), key
     td = _scene(Constant())
     s_const = const(td)["signals", "tta"]
     # by hand: the same six draws (same generator, the deployed voxel's centre as the target),

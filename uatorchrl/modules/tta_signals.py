@@ -107,10 +107,11 @@ class TTASignals(TensorDictModuleBase):
             "max_yaw_deg": float(max_yaw_deg),
             "yaw_step_deg": float(yaw_step_deg),
         }
+        self._actor_inputs = [k for k in getattr(actor, "in_keys", []) if k != "voxel_grid"]
         self.in_keys = [
             *(_CLOUD + (k,) for k in ("xyz", "rgb", "valid")),
             ("observation", "scene_bounds"),
-            *(k for k in getattr(actor, "in_keys", []) if k != "voxel_grid"),
+            *self._actor_inputs,
             (LOGITS_KEY, "translation"),
             (LOGITS_KEY, "gripper"),
         ]
@@ -146,9 +147,11 @@ class TTASignals(TensorDictModuleBase):
             aug = se3_augment(xyz, valid, target, bounds, g, **self.magnitudes)
             yaw, shift = float(aug.yaw[0]), aug.shift[0].double()
             identity = yaw == 0.0 and not bool(shift.any())
-            moved = td.clone(False)
-            moved.set(_CLOUD + ("xyz",), xyz if identity else aug.xyz)
-            moved.set("voxel_grid", voxelize(moved.get(_CLOUD + ("xyz",)), rgb, valid, bounds, v))
+            grid = voxelize(xyz if identity else aug.xyz, rgb, valid, bounds, v)
+            # a new tensordict of the actor's other inputs: its logits must not land in the
+            # deployed ones
+            moved = td.select(*self._actor_inputs, strict=False)
+            moved.set("voxel_grid", grid)
             out = self.actor(moved)
             lk = out.get((LOGITS_KEY, "translation"))[0]
             p = torch.softmax(lk.double().flatten(), 0)
