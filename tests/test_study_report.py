@@ -547,6 +547,11 @@ def test_a_folder_two_evaluations_filled_keeps_both_arms(tmp_path):
     greedy, _ = load_arm(tmp_path, "greedy")
     uncal, run = load_arm(tmp_path, "ua-uncalibrated")
     assert len(greedy) == 3 * 40 and len(uncal) == 3 * 20 and len(run["seeds"]) == 20
+    # the first command again (a resume): greedy is still read on all 40 seeds
+    _folder(tmp_path, {"greedy": first, "ua-calibrated": first, "ua-uncalibrated": first},
+            seeds=SEEDS[:20])  # fmt: skip
+    assert len(run_configs(tmp_path)) == 2
+    assert len(load_arm(tmp_path, "greedy")[0]) == 3 * 40
     # a later run that covers the earlier one's episodes (every strategy, its seeds) drops it
     _folder(tmp_path, {"greedy": first, "ua-calibrated": first, "ua-uncalibrated": first})
     assert [c["strategies"] for c in run_configs(tmp_path)] == [

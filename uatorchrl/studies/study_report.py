@@ -136,9 +136,14 @@ def load_arm(folder: str | os.PathLike, strategy: str) -> tuple[Arm, dict[str, A
     """
     folder = Path(folder)
     run = _run_config(folder)
-    # the latest evaluation that ran the strategy (a folder several commands filled keeps the
-    # earlier ones' settings: store.write_run_file)
-    run = next((c for c in run_configs(folder) if strategy in c.get("strategies", [])), run)
+    # a folder several commands filled keeps the earlier ones' settings (store.write_run_file):
+    # of those that ran the strategy with the latest one's fingerprints, the one with the most
+    # seeds (ties: the latest)
+    ran = [c for c in run_configs(folder) if strategy in c.get("strategies", [])]
+    if ran:
+        prints = _strategy_prints(ran[0], strategy)
+        run = max((c for c in ran if _strategy_prints(c, strategy) == prints),
+                  key=lambda c: len(c.get("seeds", [])))  # fmt: skip
     if strategy not in run.get("strategies", []):
         raise ConfigError(
             f"{folder} ran the strategies {run.get('strategies')}, not {strategy!r}: name the "
@@ -148,6 +153,16 @@ def load_arm(folder: str | os.PathLike, strategy: str) -> tuple[Arm, dict[str, A
     if not rows:
         raise ConfigError(f"{folder} holds no finished {strategy!r} episode yet")
     return {(r["task"], int(r["seed"])): r for r in rows}, run
+
+
+def _strategy_prints(run: dict[str, Any], strategy: str) -> dict[str, str] | None:
+    """``{task: fingerprint}`` of one strategy in a run's settings (``None``: unreadable)."""
+    from uatorchrl.evaluation.store import fingerprint
+
+    try:
+        return {t: fingerprint(run, strategy, t) for t in run["tasks"]}
+    except (KeyError, TypeError):
+        return None
 
 
 def compare_arms(
