@@ -50,7 +50,7 @@ from uatorchrl.evaluation.store import (
 from uatorchrl.inputs import read_profile, read_selector_file, read_temperature_file
 from uatorchrl.loggers import check_logger, make_logger
 
-__all__ = ["evaluate", "resolve"]
+__all__ = ["evaluate", "resolve", "run_policy"]
 
 SELECTOR_FILE_EXTRAS = (
     "search_step",
@@ -564,6 +564,24 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
     return result
 
 
+def run_policy(run: dict[str, Any], actor, strategy: str, *, scaler=None, **help_kwargs):
+    """The policy a resolved run (:func:`resolve`, or a ``run.json``'s ``config``) deploys for
+    ``strategy``: its deployment profile's per-task selectors, or its selector keys."""
+    from uatorchrl.policy import make_policy
+
+    if run.get("profile") is not None:  # each task's own selector, routed by "task"
+        return make_policy(actor, strategy, scaler=scaler, per_task=run["profile"], **help_kwargs)
+    return make_policy(
+        actor,
+        strategy,
+        scaler=scaler,
+        distance=run["distance"],
+        selection=run["selection"],
+        **help_kwargs,
+        **_selector_kwargs(run["tau"], run["search_size"], dict(run["selector_extra"] or {})),
+    )
+
+
 def _todo(run: dict[str, Any], rows: list[dict[str, Any]]) -> dict[tuple[str, str], list[int]]:
     """Per ``(task, strategy)``, the run's seeds without a current episode in ``rows`` (one
     whose fingerprint matches the run's); prints how many are done."""
@@ -611,9 +629,6 @@ class _Session:
                 "help_threshold": run["abstain"]["threshold"],
                 "help_rule": run["abstain"]["rule"],
             }
-        self.selector_kwargs = _selector_kwargs(
-            run["tau"], run["search_size"], dict(run["selector_extra"] or {})
-        )
         self.log = EpisodeLog(self.out / EPISODES_FILE)
         self.kf_log = EpisodeLog(self.out / KEYFRAMES_FILE)
         n_all = len(run["seeds"]) * len(run["tasks"]) * len(run["strategies"])
@@ -633,22 +648,10 @@ class _Session:
         self.rows.append(row)
 
     def policy_for(self, strategy: str):
-        from uatorchrl.policy import base_strategy, make_policy
+        from uatorchrl.policy import base_strategy
 
         help_ = self.help_kwargs if strategy != base_strategy(strategy) else {}
-        if self.run["profile"] is not None:  # each task's own selector, routed by "task"
-            return make_policy(
-                self.actor, strategy, scaler=self.scaler, per_task=self.run["profile"], **help_
-            )
-        return make_policy(
-            self.actor,
-            strategy,
-            scaler=self.scaler,
-            distance=self.run["distance"],
-            selection=self.run["selection"],
-            **help_,
-            **self.selector_kwargs,
-        )
+        return run_policy(self.run, self.actor, strategy, scaler=self.scaler, **help_)
 
     def play(self, task: str, strategy: str, policy, seeds: list[int], on_episode, progress=True):
         from uatorchrl.evaluation.rollout import run_episodes

@@ -48,19 +48,11 @@ def _policy(run: dict[str, Any], strategy: str, actor, scaler, snapshots, tta_dr
     extra signal modules before the decoder."""
     from tensordict.nn import TensorDictSequential
 
-    from uatorchrl.evaluation.evaluate import _selector_kwargs
+    from uatorchrl.evaluation.evaluate import run_policy
     from uatorchrl.modules import EnsembleSignals, TTASignals, Voxelizer
     from uatorchrl.modules.signals import UncertaintySignals
-    from uatorchrl.policy import make_policy
 
-    if run.get("profile"):
-        policy = make_policy(actor, strategy, scaler=scaler, per_task=run["profile"])
-    else:
-        kwargs = _selector_kwargs(run["tau"], run["search_size"], dict(run["selector_extra"] or {}))
-        policy = make_policy(
-            actor, strategy, scaler=scaler, distance=run["distance"], selection=run["selection"],
-            **kwargs,
-        )  # fmt: skip
+    policy = run_policy(run, actor, strategy, scaler=scaler)
     from uatorchrl.modules import KeyframeActionDecoder
 
     # without the pose decoder: nothing here executes
