@@ -95,7 +95,7 @@ def test_first_keyframe_report_against_a_hand_refit():
     sets = {k: FEATURE_SETS[k] for k in ("heatmap", "heatmap+ensemble", "all")}
     doc = first_keyframe_report(calib, test, feature_sets=sets, Cs=(0.01, 1.0))
     by = {(r["name"], r["task_prior"]): r for r in doc["rows"]}
-    assert len(by) == 6 and doc["calib_episodes"] == 360
+    assert len(by) == 7 and doc["calib_episodes"] == 360
     # the signal that carries success within a task is found; the noise is not
     assert by["heatmap+ensemble", False]["auroc_within_task"]["mean"] > 0.75
     assert abs(by["heatmap", False]["auroc_within_task"]["mean"] - 0.5) < 0.1
@@ -136,3 +136,86 @@ def test_first_keyframe_report_against_a_hand_refit():
         assert r["auroc_within_task"]["per_task"][t] == pytest.approx(want, abs=1e-9)
     fpr, tpr, _ = roc_curve(failed, risk)
     assert r["tpr_at_fpr10"] == pytest.approx(tpr[fpr <= 0.1].max(), abs=1e-9)
+
+
+def _ltt_by_hand(risk, failed, eps, delta, min_accepted):
+    """Fixed-sequence testing over the distinct risks, strict to loose, transcribed from Learn
+    then Test: the loosest threshold before the first null not rejected (None: nothing)."""
+    import numpy as np
+    from scipy.stats import binom
+
+    best = None
+    for lam in np.unique(risk):
+        acc = risk <= lam
+        m, k = int(acc.sum()), int(failed[acc].sum())
+        if m < min_accepted or (1 - eps) ** m > delta:
+            continue  # not in the sequence
+        if binom.cdf(k, m, eps) > delta:
+            break
+        best = float(lam)
+    return best
+
+
+def test_early_help_is_certified_on_held_out_calib_rows_and_holds_on_test():
+    import numpy as np
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.preprocessing import StandardScaler
+
+    from uatorchrl.calibration.selective import default_min_accepted
+    from uatorchrl.studies.failure_report import _ltt_holdout
+    from uatorchrl.studies.first_keyframe import FEATURE_SETS, early_help_report
+
+    calib, test = _synthetic_rows(200, 2), _synthetic_rows(1000, 3)
+    sets = {"heatmap+ensemble": FEATURE_SETS["heatmap+ensemble"]}
+    doc = early_help_report(calib, test, feature_sets=sets, epsilons=(0.1, 0.2), Cs=(1.0,))
+    assert doc["calib_fit_episodes"] == doc["calib_ltt_episodes"] == 300
+    by = {(r["name"], r["epsilon"]): r for r in doc["rows"]}
+    assert set(by) == {("heatmap+ensemble", 0.1), ("heatmap+ensemble", 0.2),
+                       ("task prior", 0.1), ("task prior", 0.2)}  # fmt: skip
+    # by hand: fit on the rows not held out, certify on the held-out ones
+    calib = sorted(calib, key=lambda x: (x["task"], x["seed"]))
+    held = _ltt_holdout(calib, 0.5, 0)
+    fit = [q for q, h in zip(calib, held) if not h]
+    ltt = [q for q, h in zip(calib, held) if h]
+    feats = list(FEATURE_SETS["heatmap+ensemble"])
+    prior = {t: (sum(q["success"] for q in fit if q["task"] == t) + 1)
+             / (sum(q["task"] == t for q in fit) + 2) for t in "ABC"}  # fmt: skip
+
+    def x(rows):
+        return np.array([[q[f] for f in feats] + [prior[q["task"]]] for q in rows], float)
+
+    s = StandardScaler().fit(x(fit))
+    m = LogisticRegression(C=1.0, max_iter=2000).fit(s.transform(x(fit)),
+                                                     [q["success"] for q in fit])  # fmt: skip
+    risk_l = 1 - m.predict_proba(s.transform(x(ltt)))[:, 1]
+    risk_t = 1 - m.predict_proba(s.transform(x(test)))[:, 1]
+    failed_l = np.array([not q["success"] for q in ltt])
+    failed_t = np.array([not q["success"] for q in test])
+    for eps in (0.1, 0.2):
+        r = by["heatmap+ensemble", eps]
+        want = _ltt_by_hand(risk_l, failed_l, eps, 0.1, default_min_accepted(eps, 0.1))
+        assert r["valid"] and r["threshold"] == pytest.approx(want, rel=1e-9)
+        acc = risk_t <= want
+        assert r["test_n_accepted"] == acc.sum() and r["test_n_failed"] == failed_t[acc].sum()
+        # the guarantee on 3,000 new episodes (the within-task signal makes it reachable)
+        assert r["test_failure_rate_accepted"] <= eps + 0.03 and r["test_accepted_share"] > 0.05
+        assert r["help_keyframe_median"] == 0.0
+    # the prior alone accepts by task: task C (base rate 0.8) first, task A never
+    r = by["task prior", 0.2]
+    assert r["test_accepted_by_task"]["A"] == 0.0
+    assert r["test_accepted_by_task"]["C"] >= r["test_accepted_by_task"]["B"]
+
+
+def test_early_help_certifies_nothing_where_nothing_predicts_and_failure_is_common():
+    import numpy as np
+
+    from uatorchrl.studies.first_keyframe import early_help_report
+
+    rng = np.random.default_rng(4)
+    rows = [{"task": t, "seed": i, "success": bool(rng.uniform() < 0.4),
+             "calibrated/max_prob": float(rng.normal())} for t in "AB" for i in range(100)]  # fmt: skip
+    doc = early_help_report(rows, rows, feature_sets={"max": ["calibrated/max_prob"]},
+                            epsilons=(0.1,))  # fmt: skip
+    for r in doc["rows"]:
+        assert not r["valid"] and r["threshold"] is None
+        assert r["test_n_accepted"] == 0 and r["test_failure_rate_accepted"] is None

@@ -38,7 +38,13 @@ from uatorchrl.evaluation.store import (
     read_keyframes,
 )
 
-__all__ = ["FEATURE_SETS", "FIRST_KEYFRAME_FILE", "first_keyframe_report", "first_keyframe_signals"]
+__all__ = [
+    "FEATURE_SETS",
+    "FIRST_KEYFRAME_FILE",
+    "early_help_report",
+    "first_keyframe_report",
+    "first_keyframe_signals",
+]
 
 FIRST_KEYFRAME_FILE = "first_keyframe.jsonl"
 
@@ -252,6 +258,68 @@ def _matrix(rows, features, fill: np.ndarray | None = None):
     return np.where(np.isnan(x), fill, x), fill
 
 
+def _task_priors(rows: Sequence[dict[str, Any]]) -> tuple[dict[str, float], float]:
+    """Per task its success rate ``(k + 1) / (n + 2)`` on ``rows``, and the same over all rows
+    (for a task the rows lack)."""
+    y = np.array([int(r["success"]) for r in rows])
+    tasks = np.array([r["task"] for r in rows])
+    prior = {t: (y[tasks == t].sum() + 1) / ((tasks == t).sum() + 2) for t in sorted(set(tasks))}
+    return prior, (y.sum() + 1) / (len(y) + 2)
+
+
+def _designs(fit_rows, others, feats, with_prior: bool) -> list[np.ndarray]:
+    """The design matrices of ``fit_rows`` and of each of ``others``: the columns ``feats``
+    (missing values: their ``fit_rows`` mean) and, ``with_prior``, the task prior of
+    ``fit_rows``."""
+    x_fit, fill = _matrix(fit_rows, feats)
+    xs = [x_fit] + [_matrix(rows, feats, fill)[0] for rows in others]
+    if with_prior:
+        prior, overall = _task_priors(fit_rows)
+        rows_of = [fit_rows, *others]
+        xs = [
+            np.c_[x, [prior.get(r["task"], overall) for r in rows]] for x, rows in zip(xs, rows_of)
+        ]
+    return xs
+
+
+def _fit_cv(x: np.ndarray, y: np.ndarray, Cs: Sequence[float], folds: int):
+    """A standardised L2 logistic regression of ``y`` on ``x`` with ``C`` chosen by
+    ``folds``-fold cross-validation (pooled out-of-fold log loss; fold ``i`` holds rows
+    ``i::folds``; ties: the earlier ``C``), refitted on every row: ``(scaler, model, C, loss)``."""
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.metrics import log_loss
+    from sklearn.preprocessing import StandardScaler
+
+    def fit(xs, ys, c):
+        sc = StandardScaler().fit(xs)
+        return sc, LogisticRegression(C=c, max_iter=2000).fit(sc.transform(xs), ys)
+
+    fold_of = np.arange(len(y)) % folds
+    losses = []
+    for c in Cs:
+        p = np.empty(len(y))
+        for i in range(folds):
+            tr, te = fold_of != i, fold_of == i
+            sc, m = fit(x[tr], y[tr], c)
+            p[te] = m.predict_proba(sc.transform(x[te]))[:, 1]
+        losses.append(log_loss(y, np.clip(p, 1e-12, 1 - 1e-12), labels=[0, 1]))
+    best = int(np.argmin(losses))
+    sc, m = fit(x, y, Cs[best])
+    return sc, m, Cs[best], float(losses[best])
+
+
+def _risk(sc, m, x: np.ndarray) -> np.ndarray:
+    return 1.0 - m.predict_proba(sc.transform(x))[:, 1]
+
+
+def _sets(feature_sets) -> list[tuple[str, tuple[str, ...], bool]]:
+    """``(name, columns, with_prior)`` of every predictor compared: each set without and with
+    the task prior, and the task prior alone (``"task prior"``)."""
+    sets = dict(feature_sets or FEATURE_SETS)
+    out = [(n, tuple(f), p) for n, f in sets.items() for p in (False, True)]
+    return out + [("task prior", (), True)]
+
+
 def first_keyframe_report(
     calib: Sequence[dict[str, Any]],
     test: Sequence[dict[str, Any]],
@@ -264,12 +332,12 @@ def first_keyframe_report(
     only, judged on ``test``.
 
     For each feature set, with and without the task prior (the task's calib success rate
-    ``(k + 1) / (n + 2)``): ``C`` of a standardised L2 logistic regression chosen by
-    ``folds``-fold cross-validation on calib (pooled out-of-fold log loss; fold ``i`` holds the
-    sorted ``(task, seed)`` ids ``i::folds``), refitted on all calib rows, then on test: the
-    pooled AUROC of the failure risk, the AUROC within each task and their mean (where the task
-    prior cannot help), and the TPR at 10 % FPR. A missing value (a signal undefined on a row)
-    is the column's calib mean.
+    ``(k + 1) / (n + 2)``), and for the task prior alone: ``C`` of a standardised L2 logistic
+    regression chosen by ``folds``-fold cross-validation on calib (pooled out-of-fold log loss;
+    fold ``i`` holds the sorted ``(task, seed)`` ids ``i::folds``), refitted on all calib rows,
+    then on test: the pooled AUROC of the failure risk, the AUROC within each task and their
+    mean (where the task prior cannot help), and the TPR at 10 % FPR. A missing value (a signal
+    undefined on a row) is the column's calib mean.
 
     Args:
         calib, test: rows of :func:`first_keyframe_signals` (``task``, ``success`` and the
@@ -281,66 +349,129 @@ def first_keyframe_report(
         ``{"rows": [{"name", "features", "task_prior", "C", "cv_log_loss", "auroc",
         "auroc_within_task": {"mean", "per_task"}, "tpr_at_fpr10"}], "calib_episodes",
         "test_episodes"}``.
-    """
-    from sklearn.linear_model import LogisticRegression
-    from sklearn.metrics import log_loss
-    from sklearn.preprocessing import StandardScaler
 
+    Examples:
+        >>> rows = [{"task": t, "seed": i, "success": i % 3 == 0, "calibrated/max_prob": i / 9}
+        ...         for t in "AB" for i in range(30)]
+        >>> doc = first_keyframe_report(rows, rows, feature_sets={"max": ["calibrated/max_prob"]})
+        >>> [(r["name"], r["task_prior"]) for r in doc["rows"]]
+        [('max', False), ('max', True), ('task prior', True)]
+    """
     from uatorchrl.modules.success_predictor import auroc
     from uatorchrl.studies.failure_report import tpr_at_fpr
 
-    sets = dict(feature_sets or FEATURE_SETS)
     calib = sorted(calib, key=lambda r: (r["task"], r["seed"]))
     y_c = np.array([int(r["success"]) for r in calib])
     failed_t = np.array([not r["success"] for r in test])
     tasks_t = np.array([r["task"] for r in test])
-    prior: dict[str, float] = {}
-    for t in sorted({r["task"] for r in calib}):
-        ys = y_c[[r["task"] == t for r in calib]]
-        prior[t] = (ys.sum() + 1) / (len(ys) + 2)
-    overall = (y_c.sum() + 1) / (len(y_c) + 2)
-    fold_of = np.arange(len(calib)) % folds
-
-    def fit(x, y, c):
-        sc = StandardScaler().fit(x)
-        return sc, LogisticRegression(C=c, max_iter=2000).fit(sc.transform(x), y)
-
     out = []
-    for name, feats in sets.items():
-        for with_prior in (False, True):
-            x_c, fill = _matrix(calib, feats)
-            x_t, _ = _matrix(test, feats, fill)
-            if with_prior:
-                x_c = np.c_[x_c, [prior[r["task"]] for r in calib]]
-                x_t = np.c_[x_t, [prior.get(r["task"], overall) for r in test]]
-            losses = []
-            for c in Cs:
-                p = np.empty(len(calib))
-                for i in range(folds):
-                    tr, te = fold_of != i, fold_of == i
-                    sc, m = fit(x_c[tr], y_c[tr], c)
-                    p[te] = m.predict_proba(sc.transform(x_c[te]))[:, 1]
-                losses.append(log_loss(y_c, np.clip(p, 1e-12, 1 - 1e-12), labels=[0, 1]))
-            best = int(np.argmin(losses))  # ties: the smaller C (the list's order)
-            sc, m = fit(x_c, y_c, Cs[best])
-            risk = 1.0 - m.predict_proba(sc.transform(x_t))[:, 1]
-            within = {}
-            for t in sorted(set(tasks_t)):
-                sel = tasks_t == t
-                f = failed_t[sel]
-                within[t] = None if f.all() or not f.any() else auroc(risk[sel], f).auroc
-            defined = [v for v in within.values() if v is not None]
+    for name, feats, with_prior in _sets(feature_sets):
+        x_c, x_t = _designs(calib, [test], feats, with_prior)
+        sc, m, c_best, loss = _fit_cv(x_c, y_c, Cs, folds)
+        risk = _risk(sc, m, x_t)
+        within = {}
+        for t in sorted(set(tasks_t)):
+            f = failed_t[tasks_t == t]
+            within[t] = None if f.all() or not f.any() else auroc(risk[tasks_t == t], f).auroc
+        defined = [v for v in within.values() if v is not None]
+        out.append({
+            "name": name,
+            "features": list(feats) + ([TASK_PRIOR] if with_prior else []),
+            "task_prior": with_prior,
+            "C": c_best,
+            "cv_log_loss": loss,
+            "auroc": auroc(risk, failed_t).auroc,
+            "auroc_within_task": {
+                "mean": float(np.mean(defined)) if defined else None,
+                "per_task": within,
+            },
+            "tpr_at_fpr10": tpr_at_fpr(risk, failed_t, 0.10),
+        })  # fmt: skip
+    return {"rows": out, "calib_episodes": len(calib), "test_episodes": len(test)}
+
+
+def early_help_report(
+    calib: Sequence[dict[str, Any]],
+    test: Sequence[dict[str, Any]],
+    *,
+    feature_sets: dict[str, Sequence[str]] | None = None,
+    epsilons: Sequence[float] = (0.1, 0.2, 0.3),
+    delta: float = 0.1,
+    ltt_holdout: float = 0.5,
+    seed: int = 0,
+    Cs: Sequence[float] = (0.01, 0.1, 1.0, 10.0),
+    folds: int = 5,
+) -> dict[str, Any]:
+    """Help asked before the first move, with a Learn-then-Test guarantee on the accepted
+    episodes.
+
+    The rule: before keyframe 0 is executed, an episode whose first-keyframe failure risk
+    exceeds the threshold is handed over; the others run to their end unaided. Per predictor
+    (each feature set with the task prior, and the prior alone; see
+    :func:`first_keyframe_report`), ``ltt_holdout`` of each task's calib rows (drawn with
+    ``seed``, as ``uatorchrl failure`` does) are kept out of the fit; the model is fitted (``C``
+    by cross-validation) on the rest, and
+    :func:`~uatorchrl.calibration.selective.learn_then_test` certifies, on the held-out rows,
+    the loosest threshold whose failure rate among accepted episodes is ``<= epsilon`` with
+    probability ``>= 1 - delta``. On test: the accepted share (overall and per task), the
+    failure rate among accepted with its exact 95 % interval. Every hand-over is at keyframe 0
+    by construction.
+
+    Args:
+        calib, test: rows of :func:`first_keyframe_signals`.
+        feature_sets: name -> columns (default :data:`FEATURE_SETS`).
+        epsilons, delta: the guarantee's failure rates and error probability.
+        ltt_holdout, seed: the share of calib rows per task kept for the threshold, and the draw.
+        Cs, folds: the cross-validation grid and folds of the fit.
+
+    Returns:
+        ``{"rows": [{"name", "features", "C", "epsilon", "delta", "threshold", "valid",
+        "calib_n", "calib_accepted_share", "test_accepted_share", "test_accepted_by_task",
+        "test_n_accepted", "test_n_failed", "test_failure_rate_accepted",
+        "test_failure_rate_accepted_ci95", "help_keyframe_median"}], "calib_fit_episodes",
+        "calib_ltt_episodes", "test_episodes"}``.
+    """
+    from uatorchrl.calibration.selective import evaluate_threshold, learn_then_test
+    from uatorchrl.studies.failure_report import _ltt_holdout, binomial_interval
+
+    calib = sorted(calib, key=lambda r: (r["task"], r["seed"]))
+    held = _ltt_holdout(list(calib), ltt_holdout, seed)
+    fit_rows = [r for r, h in zip(calib, held) if not h]
+    ltt_rows = [r for r, h in zip(calib, held) if h]
+    y_fit = np.array([int(r["success"]) for r in fit_rows])
+    failed_l = np.array([not r["success"] for r in ltt_rows])
+    failed_t = np.array([not r["success"] for r in test])
+    tasks_t = np.array([r["task"] for r in test])
+    out = []
+    for name, feats, with_prior in _sets(feature_sets):
+        if not with_prior:
+            continue
+        x_f, x_l, x_t = _designs(fit_rows, [ltt_rows, test], feats, with_prior)
+        sc, m, c_best, _ = _fit_cv(x_f, y_fit, Cs, folds)
+        risk_l, risk_t = _risk(sc, m, x_l), _risk(sc, m, x_t)
+        for eps in epsilons:
+            res = learn_then_test(risk_l, failed_l, eps, delta)
+            ev = evaluate_threshold(risk_t, failed_t, res.threshold)
+            acc = risk_t <= res.threshold
+            ci = binomial_interval(ev.n_failed, ev.n_accepted)
             out.append({
                 "name": name,
-                "features": list(feats) + ([TASK_PRIOR] if with_prior else []),
-                "task_prior": with_prior,
-                "C": Cs[best],
-                "cv_log_loss": float(losses[best]),
-                "auroc": auroc(risk, failed_t).auroc,
-                "auroc_within_task": {
-                    "mean": float(np.mean(defined)) if defined else None,
-                    "per_task": within,
-                },
-                "tpr_at_fpr10": tpr_at_fpr(risk, failed_t, 0.10),
+                "features": list(feats) + [TASK_PRIOR],
+                "C": c_best,
+                "epsilon": eps,
+                "delta": delta,
+                "threshold": float(res.threshold) if res.valid else None,
+                "valid": bool(res.valid),
+                "calib_n": int(res.n),
+                "calib_accepted_share": float(res.accepted_share),
+                "test_accepted_share": ev.accepted_share,
+                "test_accepted_by_task": {t: float(acc[tasks_t == t].mean())
+                                          for t in sorted(set(tasks_t))},
+                "test_n_accepted": ev.n_accepted,
+                "test_n_failed": ev.n_failed,
+                "test_failure_rate_accepted": None if not ev.n_accepted else ev.failure_rate,
+                "test_failure_rate_accepted_ci95": None if ci is None else list(ci),
+                "help_keyframe_median": 0.0 if ev.n_accepted < ev.n else None,
             })  # fmt: skip
-    return {"rows": out, "calib_episodes": len(calib), "test_episodes": len(test)}
+    return {"rows": out, "calib_fit_episodes": len(fit_rows),
+            "calib_ltt_episodes": len(ltt_rows), "test_episodes": len(test)}  # fmt: skip
