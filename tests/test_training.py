@@ -456,3 +456,51 @@ def test_validation_per_task_is_each_task_s_own_validation(demo_root, tmp_path):
     plain = validate(actor, kf, vox, model_cfg, cfg)  # the mean over tasks is the plain mean
     assert "per_task" not in plain
     assert {k: got[k] for k in plain} == pytest.approx(plain, rel=1e-5)
+
+
+def test_fine_tuning_starts_from_the_init_weights_on_a_subset(demo_root, tmp_path):
+    from uatorchrl.errors import ConfigError
+    from uatorchrl.training.trainer import load_keyframes
+
+    base = tmp_path / "base"
+    train(_cfg(demo_root, base, "steps=3"))
+    init = torch.load(base / "policy.pt", weights_only=False)
+    # lr 0: one step leaves the weights where init had them; the model.* defaults (a larger
+    # actor) give way to init's config, the vocabulary is init's
+    args = [f"demos={demo_root}", f"tasks=[{TASK}]", f"split={SPLIT}", "batch=2", "steps=1",
+            "lr=0", "progress=false", "augment=false", f"init={base / 'policy.pt'}"]  # fmt: skip
+    ft = tmp_path / "ft"
+    res = train(load_config(TrainConfig, None, [*args, f"out={ft}"]))
+    ckpt = torch.load(ft / "checkpoint.pt", weights_only=False)
+    assert res["step"] == 1 and ckpt["config"] == init["config"]
+    assert ckpt["encoder"] == init["encoder"]
+    for k, v in init["model"].items():
+        torch.testing.assert_close(ckpt["model"][k], v, msg=k)
+    meta = torch.load(ft / "policy.pt", weights_only=False)["metadata"]
+    assert meta["init"]["path"] == str(base / "policy.pt") and len(meta["init"]["sha256"]) == 64
+    # with a learning rate the weights move
+    ft2 = tmp_path / "ft2"
+    train(load_config(TrainConfig, None, [*args, "lr=1e-2", f"out={ft2}"]))
+    moved = torch.load(ft2 / "checkpoint.pt", weights_only=False)["model"]
+    assert any(not torch.equal(moved[k], v) for k, v in init["model"].items())
+    # a task init never saw, or a missing file, is one clear error
+    with pytest.raises(ConfigError, match="was trained on"):
+        train(load_config(TrainConfig, None, [*args, "tasks=[PushCube-v1]", f"out={tmp_path}/x"]))
+    with pytest.raises(CheckpointError, match="no checkpoint at"):
+        train(
+            load_config(TrainConfig, None, [*args, f"init={tmp_path}/none.pt", f"out={tmp_path}/y"])
+        )
+
+    # episodes_per_task: the first N of the episodes not held out (the demos hold 2: 1 is held)
+    train_kf, _, held, _, _ = load_keyframes(
+        _cfg(demo_root, "unused", "episodes_per_task=1"), [TASK]
+    )
+    all_kf, _, _, _, _ = load_keyframes(_cfg(demo_root, "unused"), [TASK])
+    assert set(train_kf["episode_seed"].flatten().tolist()) == set(
+        all_kf["episode_seed"].flatten().tolist()
+    )
+    assert not set(train_kf["episode_seed"].flatten().tolist()) & set(held[TASK])
+    with pytest.raises(ConfigError, match=r"episodes_per_task=2.*fewer train episodes"):
+        load_keyframes(_cfg(demo_root, "unused", "episodes_per_task=2"), [TASK])
+    with pytest.raises(ConfigError, match="episodes_per_task must be >= 1"):
+        load_keyframes(_cfg(demo_root, "unused", "episodes_per_task=0"), [TASK])

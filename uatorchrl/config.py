@@ -281,6 +281,14 @@ class TrainConfig:
     )
     out: str = _help("run directory", "runs/default")
     resume: bool = _help("continue from <out>/checkpoint.pt", False)
+    init: str | None = _help(
+        "fine-tune: start from this policy or training checkpoint's weights, model config "
+        "(it replaces model.*) and vocabulary, with a fresh optimiser and schedule; null: random",
+        None,
+    )
+    episodes_per_task: int | None = _help(
+        "train on the first N episodes per task (by seed) of those not held out; null: all", None
+    )
     time_limit_minutes: float | None = _help(
         "stop (checkpointed, resumable) after this many minutes of this run; null: no limit", None
     )

@@ -42,6 +42,7 @@ from uatorchrl.checkpoint import (
     atomic_save,
     export_policy,
     load_training_checkpoint,
+    read_checkpoint,
 )
 from uatorchrl.config import TrainConfig
 from uatorchrl.data.demos import load_demos
@@ -108,6 +109,19 @@ def load_keyframes(
         for t in held:
             if t in held_out:
                 held[t] = [int(x) for x in held_out[t] if int(x) in set(seeds[t])]
+    kept = {t: [s for s in seeds[t] if s not in set(held[t])] for t in seeds}
+    if cfg.episodes_per_task is not None:
+        n = cfg.episodes_per_task
+        if n < 1:
+            raise ConfigError(f"episodes_per_task must be >= 1 (or null: all), got {n}")
+        short = {t: len(v) for t, v in kept.items() if len(v) < n}
+        if short:
+            raise ConfigError(
+                f"episodes_per_task={n}, but {cfg.demos} has fewer train episodes (not held "
+                f"out) for {short}; record more demos (uatorchrl demos split={cfg.split}) or "
+                "lower episodes_per_task"
+            )
+        kept = {t: v[:n] for t, v in kept.items()}
     train, val, val_tasks = [], [], []
     for t, d in per_task.items():
         ep = d["episode_seed"].flatten().tolist()
@@ -115,7 +129,7 @@ def load_keyframes(
             if int(s) in held[t]:
                 val.append(d[i])
                 val_tasks.append(t)
-            else:
+            elif int(s) in set(kept[t]):
                 train.append(d[i])
     if not train:
         raise ConfigError(
@@ -239,6 +253,24 @@ def _lr_cycles(ckpt: dict[str, Any] | None, cfg: TrainConfig) -> tuple[list[dict
     return cycles, True
 
 
+def _read_init(cfg: TrainConfig, tasks: list[str]) -> dict[str, Any] | None:
+    """The checkpoint a fine-tuning run starts from (``init``), checked to know every task."""
+    if not cfg.init:
+        return None
+    init = read_checkpoint(cfg.init)
+    try:
+        VoxelActorConfig(**init["config"])
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"{cfg.init} holds an invalid actor config: {exc}") from exc
+    unknown = [t for t in tasks if init.get("tasks") and t not in init["tasks"]]
+    if unknown:
+        raise ConfigError(
+            f"init={cfg.init} was trained on {init['tasks']}, not on {unknown}: its vocabulary "
+            "may lack their instructions; fine-tune on its tasks or train from scratch (init=null)"
+        )
+    return init
+
+
 def train(cfg: TrainConfig) -> dict[str, Any]:
     """Run (or resume) the training run a config describes.
 
@@ -263,6 +295,9 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     ckpt_path = out / CHECKPOINT
     model_cfg = model_config(cfg)
     tasks = resolve_tasks(cfg.tasks)
+    init = _read_init(cfg, tasks)
+    if init is not None:
+        model_cfg = VoxelActorConfig(**init["config"])
     snaps = snapshot_steps(list(cfg.snapshots), cfg.steps)
     ckpt = None
     if ckpt_path.exists():
@@ -280,6 +315,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     )
     if ckpt is not None:
         enc_state = ckpt["encoder"]
+    elif init is not None:
+        enc_state = init["encoder"]
     else:
         enc_state = {
             "dim": model_cfg.lang_dim,
@@ -297,6 +334,11 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
     )
     actor = VoxelActor(model_cfg, encoder=encoder).to(cfg.device)
     opt = torch.optim.Adam(actor.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    if ckpt is None and init is not None:
+        try:
+            actor.load_state_dict(init["model"])
+        except (RuntimeError, KeyError) as exc:
+            raise CheckpointError(f"{cfg.init}: the weights do not fit its config: {exc}") from exc
     gen = torch.Generator().manual_seed(cfg.seed)
     step = 0
     wall = 0.0  # training seconds summed over resumed segments
@@ -348,6 +390,8 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
         )
 
     def export(path: Path) -> Path:
+        from uatorchrl.evaluation.store import sha256_file
+
         return export_policy(
             actor,
             path,
@@ -362,6 +406,10 @@ def train(cfg: TrainConfig) -> dict[str, Any]:
                 "lr_cycles": cycles,
                 "bf16": cfg.bf16,
                 "augment": cfg.augment,
+                "init": None
+                if init is None
+                else {"path": str(cfg.init), "sha256": sha256_file(cfg.init)},
+                "episodes_per_task": cfg.episodes_per_task,
                 "demos": str(cfg.demos),
                 "split": cfg.split,
                 "train_keyframes": int(n_train),
