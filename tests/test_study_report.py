@@ -206,6 +206,12 @@ def test_the_study_command_writes_json_and_figure(folders, tmp_path, capsys):
     assert (out.parent / "gain_per_task.png").stat().st_size > 10_000
     assert "ua-calibrated - greedy (primary)" in capsys.readouterr().out
     assert main(["study", "arms=[greedy]", f"out={out}"]) == 2  # a clear error, no traceback
+    # another name beside it: its figure takes its stem and leaves the first study's alone
+    before = (out.parent / "gain_per_task.png").read_bytes()
+    other = out.parent / "tuned_study.json"
+    assert main([*args[:-3], f"out={other}", "bootstrap=500", "temperatures=null"]) == 0
+    assert (out.parent / "tuned_study_gain_per_task.png").stat().st_size > 10_000
+    assert (out.parent / "gain_per_task.png").read_bytes() == before
 
 
 def test_variations_document(folders, tmp_path):

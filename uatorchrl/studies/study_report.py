@@ -884,7 +884,9 @@ def _profiles(path: str, tasks: list[str]) -> dict[str, Any]:
 def study(cfg) -> dict[str, Any]:
     """``uatorchrl study``: write ``cfg.out`` (``study.json``) and ``gain_per_task.png`` beside it
     (the first comparison; ``cfg.gain_figures``: ``gain_per_task_<a>_vs_<b>.png`` for others);
-    with ``cfg.variations``, ``cfg.variations_out`` (``variations.json``) too.
+    with ``cfg.variations``, ``cfg.variations_out`` (``variations.json``) too. An ``out`` named
+    other than ``study.json`` prefixes its figures with its stem (``tuned_study.json``:
+    ``tuned_study_gain_per_task.png``), so two studies can share a folder.
 
     Args:
         cfg: a :class:`~uatorchrl.config.StudyConfig`.
@@ -948,6 +950,7 @@ def study(cfg) -> dict[str, Any]:
                 f"{[c['a'] + ' vs ' + c['b'] for c in doc['comparisons']]}"
             )  # before anything is written
     out = _write_json(cfg.out, doc)
+    prefix = "" if out.name == "study.json" else f"{out.stem}_"
     footnote = machine_summary()  # every figure says the machine
     temps = None
     if cfg.temperatures:
@@ -964,11 +967,11 @@ def study(cfg) -> dict[str, Any]:
         if temps is not None and not all(t in temps for t in first["per_task"]):
             temps = None  # the panel needs every task's T
         plot_gain_per_task(
-            doc, out.parent / "gain_per_task.png", a=first["a"], b=first["b"],
+            doc, out.parent / f"{prefix}gain_per_task.png", a=first["a"], b=first["b"],
             temperatures=temps, footnote=footnote,
         )  # fmt: skip
     for a, b in gain_figures:
-        plot_gain_per_task(doc, out.parent / f"gain_per_task_{a}_vs_{b}.png", a=a, b=b,
+        plot_gain_per_task(doc, out.parent / f"{prefix}gain_per_task_{a}_vs_{b}.png", a=a, b=b,
                            footnote=footnote)  # fmt: skip
     if cfg.variations:
         pairs = [parse_comparison(c) for c in cfg.variation_comparisons]
