@@ -1,7 +1,7 @@
 """Markdown tables of a ``study.json`` (``uatorchrl study``) for ``docs/results.md``.
 
-Per task: each strategy's success with its Wilson 95 % interval, the primary paired difference
-(ua-calibrated - greedy) with its bootstrap interval, won / lost pairs and McNemar's p, and from
+Per task: each arm's success with its Wilson 95 % interval, the primary paired difference
+(e.g. ua-calibrated - greedy) with its bootstrap interval, won / lost pairs and McNemar's p, and from
 ``selector_moves`` the share of keyframes the selector moved off the argmax and by how much;
 then every comparison in one line each, Spearman's rank correlation of the gain with greedy's
 success (exploratory), and the selector moves pooled.
@@ -31,11 +31,23 @@ def _ci(c: dict) -> str:
     return f"**{c['diff_points']:+.1f}** [{c['ci95'][0]:+.1f}, {c['ci95'][1]:+.1f}]"
 
 
-def tables(doc: dict, a: str = "ua-calibrated", b: str = "greedy") -> str:
+def _moves(m: dict | None) -> str:
+    """The share of keyframes moved off the argmax and the mean move (none moved: no mean)."""
+    if not m or not m["keyframes"]:
+        return "— | —"
+    mean = "—" if m["moved_cm_mean"] is None else f"{m['moved_cm_mean']:.1f}"
+    return f"{100 * m['moved_keyframes'] / m['keyframes']:.0f} % | {mean}"
+
+
+def tables(doc: dict) -> str:
     tasks = list(doc["tasks"])
-    prim = next(c for c in doc["comparisons"] if (c["a"], c["b"]) == (a, b))
+    prim = next(c for c in doc["comparisons"] if c["role"] == "primary")
+    a, b = prim["a"], prim["b"]
     moves = doc.get("selector_moves", {}).get(a, {})
-    arms = [b] + [x for x in ("ua-uncalibrated", a, "released") if x in doc["arms"] and x != b]
+    # the baseline first, then the first study's order, then the document's
+    known = ["ua-uncalibrated", "ua-calibrated", "released"]
+    rest = [x for x in doc["arms"] if x != b]
+    arms = [b] + sorted(rest, key=lambda x: known.index(x) if x in known else len(known))
     out = [
         f"| task | pairs | {' | '.join(arms)} | {a} - {b} (points) [95 % CI] | won / lost | "
         "McNemar p | keyframes moved | mean move (cm) |",
@@ -44,12 +56,7 @@ def tables(doc: dict, a: str = "ua-calibrated", b: str = "greedy") -> str:
     gains, greedy = [], []
     for t in tasks:
         c = prim["per_task"][t]
-        m = moves.get(t)
-        mv = (
-            f"{100 * m['moved_keyframes'] / m['keyframes']:.0f} % | {m['moved_cm_mean']:.1f}"
-            if m
-            else "— | —"
-        )
+        mv = _moves(moves.get(t))
         out.append(
             f"| {t} | {c['pairs']} | {' | '.join(_cell(doc, t, x) for x in arms)} | {_ci(c)} | "
             f"{c['a_only']} / {c['b_only']} | {c['p_mcnemar']:.3g} | {mv} |"
@@ -66,12 +73,7 @@ def tables(doc: dict, a: str = "ua-calibrated", b: str = "greedy") -> str:
             else "—"
         )
 
-    m = moves.get("all")
-    mv = (
-        f"{100 * m['moved_keyframes'] / m['keyframes']:.0f} % | {m['moved_cm_mean']:.1f}"
-        if m
-        else "— | —"
-    )
+    mv = _moves(moves.get("all"))
     out.append(
         f"| **equal-weight mean** | {prim['pairs']} | {' | '.join(mean(x) for x in arms)} | "
         f"{_ci(prim)} | {prim['a_only']} / {prim['b_only']} | {prim['p_mcnemar']:.3g} | {mv} |"
@@ -93,6 +95,9 @@ def tables(doc: dict, a: str = "ua-calibrated", b: str = "greedy") -> str:
         )
     for arm, per in doc.get("selector_moves", {}).items():
         x = per["all"]
+        if x["moved_cm_mean"] is None:
+            out.append(f"- moves of {arm}: none in {x['keyframes']} keyframes")
+            continue
         out.append(
             f"- moves of {arm}: {x['moved_keyframes']} of {x['keyframes']} keyframes, mean "
             f"{x['moved_cm_mean']:.2f} cm, median {x['moved_cm_median']:.2f} cm; episodes that "
