@@ -9,7 +9,7 @@ across candidates, and whether each offline score's best is the rollouts' best).
 
 Usage::
 
-    python scripts/counterfactual_check.py [--episodes 10] [--workers 2]
+    python scripts/counterfactual_check.py [--episodes 10] [--workers 2] [--tasks T ...]
 """
 
 from __future__ import annotations
@@ -36,9 +36,16 @@ def main() -> None:
     p.add_argument("--results", default="docs/results/proxy_check.json")
     p.add_argument("--episodes", type=int, default=10, help="calib demos per task")
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--tasks", nargs="*", default=None,
+                   help="only these of the tuning's tasks (default: all; the results say which)")  # fmt: skip
     a = p.parse_args()
     tune = json.loads((ROOT / a.tune / "tune.json").read_text())
     tasks = list(tune["tasks"])
+    if a.tasks is not None:
+        unknown = sorted(set(a.tasks) - set(tasks))
+        if unknown:
+            p.error(f"--tasks {unknown}: not tasks of the tuning ({tasks})")
+        tasks = [t for t in tasks if t in a.tasks]
     doc = counterfactual_check(a.checkpoint, a.temperatures, a.demos, tasks, a.out,
                                episodes=a.episodes, candidates=list(tune["candidates"]),
                                workers=a.workers)  # fmt: skip
@@ -48,6 +55,7 @@ def main() -> None:
         "hit_rate": proxy_agreement(a.tune, a.selector_file),
         "counterfactual": proxy_agreement(a.tune, offline=counterfactual),
         "counterfactual_episodes": a.episodes,
+        "counterfactual_tasks": tasks,
         "machine": machine_summary(),
     }
     out = ROOT / a.results
