@@ -258,15 +258,6 @@ def _matrix(rows, features, fill: np.ndarray | None = None):
     return np.where(np.isnan(x), fill, x), fill
 
 
-def _task_priors(rows: Sequence[dict[str, Any]]) -> tuple[dict[str, float], float]:
-    """Per task its success rate ``(k + 1) / (n + 2)`` on ``rows``, and the same over all rows
-    (for a task the rows lack)."""
-    y = np.array([int(r["success"]) for r in rows])
-    tasks = np.array([r["task"] for r in rows])
-    prior = {t: (y[tasks == t].sum() + 1) / ((tasks == t).sum() + 2) for t in sorted(set(tasks))}
-    return prior, (y.sum() + 1) / (len(y) + 2)
-
-
 def _designs(fit_rows, others, feats, with_prior: bool) -> list[np.ndarray]:
     """The design matrices of ``fit_rows`` and of each of ``others``: the columns ``feats``
     (missing values: their ``fit_rows`` mean) and, ``with_prior``, the task prior of
@@ -274,11 +265,12 @@ def _designs(fit_rows, others, feats, with_prior: bool) -> list[np.ndarray]:
     x_fit, fill = _matrix(fit_rows, feats)
     xs = [x_fit] + [_matrix(rows, feats, fill)[0] for rows in others]
     if with_prior:
-        prior, overall = _task_priors(fit_rows)
+        from uatorchrl.studies.failure_report import _task_prior
+
+        prior = _task_prior(fit_rows)  # None: over all rows, for a task fit_rows lack
         rows_of = [fit_rows, *others]
-        xs = [
-            np.c_[x, [prior.get(r["task"], overall) for r in rows]] for x, rows in zip(xs, rows_of)
-        ]
+        xs = [np.c_[x, [prior.get(r["task"], prior[None]) for r in rows]]
+              for x, rows in zip(xs, rows_of)]  # fmt: skip
     return xs
 
 
