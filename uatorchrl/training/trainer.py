@@ -109,7 +109,7 @@ def load_keyframes(
         for t in held:
             if t in held_out:
                 held[t] = [int(x) for x in held_out[t] if int(x) in set(seeds[t])]
-    kept = {t: [s for s in seeds[t] if s not in set(held[t])] for t in seeds}
+    kept = {t: [s for s in seeds[t] if s not in set(held[t])] for t in seeds}  # sorted by seed
     if cfg.episodes_per_task is not None:
         n = cfg.episodes_per_task
         if n < 1:
@@ -125,11 +125,12 @@ def load_keyframes(
     train, val, val_tasks = [], [], []
     for t, d in per_task.items():
         ep = d["episode_seed"].flatten().tolist()
+        held_t, kept_t = set(held[t]), set(kept[t])  # one set per task, not per keyframe
         for i, s in enumerate(ep):
-            if int(s) in held[t]:
+            if int(s) in held_t:
                 val.append(d[i])
                 val_tasks.append(t)
-            elif int(s) in set(kept[t]):
+            elif int(s) in kept_t:
                 train.append(d[i])
     if not train:
         raise ConfigError(
