@@ -41,6 +41,11 @@ def main() -> None:
     p.add_argument("--strategy", default="ua-calibrated")
     p.add_argument("--tta-draws", type=int, default=4)
     p.add_argument("--limit", type=int, default=None, help="episodes per task (default: all)")
+    p.add_argument("--tasks", nargs="*", default=None,
+                   help="only these tasks (default: all); a second process on other tasks "
+                   "writes to its own --out, merged afterwards with --merge")  # fmt: skip
+    p.add_argument("--merge", nargs="*", default=[],
+                   help="other --out folders whose rows are appended to --out's first")  # fmt: skip
     p.add_argument("--out", default="outputs/ten_task/first_keyframe")
     p.add_argument("--results", default="docs/results/first_keyframe.json")
     p.add_argument("--today", default="docs/results/uncertainty.json",
@@ -49,6 +54,8 @@ def main() -> None:
                    help="regenerate this split's rows and stop (two processes, one per split; "
                    "a last run without it writes the report)")  # fmt: skip
     a = p.parse_args()
+    for other in a.merge:
+        _merge(ROOT / other, ROOT / a.out)
     rows = {}
     for split, folder in (("calib", a.calib), ("test", a.test)):
         if a.only not in (None, split):
@@ -56,6 +63,7 @@ def main() -> None:
         path = first_keyframe_signals(
             ROOT / a.checkpoint, ROOT / folder, a.strategy, ROOT / a.out / split,
             snapshots=[ROOT / s for s in a.snapshots], tta_draws=a.tta_draws, limit=a.limit,
+            tasks=a.tasks,
             privileged=True,
         )  # fmt: skip
         rows[split] = [json.loads(x) for x in log_lines(path)]
@@ -86,6 +94,24 @@ def main() -> None:
               f"{r['test_accepted_share']:.3f}, failure among accepted "
               f"{'-' if f is None else f'{f:.3f}'}")  # fmt: skip
     print(f"-> {out}")
+
+
+def _merge(src: Path, dst: Path) -> None:
+    """Append ``src``'s rows of each split that ``dst`` lacks (by task and seed) to ``dst``."""
+    from uatorchrl.evaluation.store import EpisodeLog
+    from uatorchrl.studies.first_keyframe import FIRST_KEYFRAME_FILE
+
+    for split in ("calib", "test"):
+        path = src / split / FIRST_KEYFRAME_FILE
+        new = [json.loads(x) for x in log_lines(path)]
+        if not new:
+            continue
+        target = dst / split / FIRST_KEYFRAME_FILE
+        have = {(r["task"], r["seed"]) for r in map(json.loads, log_lines(target))}
+        log = EpisodeLog(target)
+        log.write_many([r for r in new if (r["task"], r["seed"]) not in have])
+        log.close()
+        print(f"{split}: {sum((r['task'], r['seed']) not in have for r in new)} rows from {src}")
 
 
 if __name__ == "__main__":

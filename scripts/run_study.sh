@@ -231,9 +231,12 @@ stage_test_demos() {
 }
 
 stage_failure() {
+  # with the regenerated first keyframes (python scripts/first_keyframe.py) when they are there
+  local fk=()
+  [ -d "$OUT/first_keyframe/test" ] && fk=(first_keyframe="$OUT/first_keyframe")
   run "$U" failure calib="$OUT/calib" test="$OUT/study" out="$OUT/failure" selective_risk=max \
     conformal.checkpoint="$CKPT" conformal.temperatures="$(winner_temperatures)" \
-    "conformal.tasks=$(kept_tasks)"
+    "conformal.tasks=$(kept_tasks)" "${fk[@]}"
   cp "$OUT/failure/uncertainty.json" "$RESULTS/uncertainty.json"
 }
 

@@ -28,6 +28,7 @@ from uatorchrl.calibration import calibrate as calibrate_mod
 from uatorchrl.calibration import sweep as sweep_mod
 from uatorchrl.calibration.cross_validation import (
     bootstrap_ece,
+    bootstrap_nll,
     cross_validate,
     cross_validated_nll,
     episode_folds,
@@ -214,6 +215,40 @@ def test_bootstrap_ece_by_hand() -> None:
     assert got[0] == pytest.approx(2 / 3 * abs(0.5 - s1) + 1 / 3 * 0.5, abs=1e-12)
     with pytest.raises(ValueError, match="n_boot"):
         bootstrap_ece({"gripper": z}, {"gripper": y}, "gripper", [1, 1, 1], n_boot=0)
+
+
+@pytest.mark.parametrize("heads", ["translation", HEADS])
+def test_bootstrap_nll_matches_a_loop_over_resamples(heads) -> None:
+    """Each resample rebuilt by hand (the drawn episodes' keyframes concatenated, duplicates
+    kept) and its NLL computed with ``log_softmax`` (:func:`ref_nll`); per-head temperatures;
+    episodes of unequal length, ids not contiguous."""
+    logits, target, ep = synthetic(7, 3, seed=4)
+    keep = [i for i in range(len(ep)) if not (ep[i] % 3 == 0 and i % 3 == 1)]
+    logits = {h: v[keep] for h, v in logits.items()}
+    target = {h: v[keep] for h, v in target.items()}
+    ep = np.array([ep[i] for i in keep])
+    temps = {"translation": 1.7, "rotation": 0.6, "gripper": 2.0, "collision": 1.2}
+    hs = [heads] if isinstance(heads, str) else list(heads)
+    n_boot = 50
+    ids = np.unique(ep)
+    draws = np.random.default_rng(3).integers(0, len(ids), size=(n_boot, len(ids)))
+    means = []
+    for d in draws:
+        idx = torch.tensor(np.concatenate([np.flatnonzero(ep == ids[j]) for j in d]))
+        means.append(sum(ref_nll(logits[h][idx], target[h][idx], h, temps[h]) for h in hs))
+    want = sum(ref_nll(logits[h], target[h], h, temps[h]) for h in hs)
+    got = bootstrap_nll(logits, target, heads, ep, n_boot=n_boot, seed=3, temperature=temps)
+    assert got[0] == pytest.approx(want, rel=1e-9)
+    assert got[1] == pytest.approx(np.percentile(means, 2.5), rel=1e-9)
+    assert got[2] == pytest.approx(np.percentile(means, 97.5), rel=1e-9)
+    assert got[1] < want < got[2]
+    # a scalar temperature applies to every head
+    one = bootstrap_nll(logits, target, heads, ep, n_boot=5, temperature=2.0)
+    assert one[0] == pytest.approx(sum(ref_nll(logits[h], target[h], h, 2.0) for h in hs))
+    with pytest.raises(ValueError, match="temperature"):
+        bootstrap_nll(logits, target, heads, ep, temperature=0.0)
+    with pytest.raises(ValueError, match="no logits"):
+        bootstrap_nll(logits, target, "nonsense", ep)
 
 
 def test_is_separable_truth_table() -> None:
@@ -414,6 +449,23 @@ def test_calibrate_writes_the_new_columns(
             (ece, lo, hi), abs=1e-9
         )
     assert all(by_head[h][f"ece_{w}_lo"] is None for h in HEADS[1:] for w in ("before", "after"))
+    # the NLL's interval (translation and joint): the same episode resamples, by a loop
+    t_after = {h: by_head[h]["temperature"] for h in HEADS}
+    ids = np.unique(ep)
+    draws = np.random.default_rng(0).integers(0, len(ids), size=(300, len(ids)))
+    for h, hs in (("translation", ["translation"]), ("joint", list(HEADS))):
+        for when, t in (("before", dict.fromkeys(HEADS, 1.0)), ("after", t_after)):
+            means = []
+            for d in draws:
+                idx = torch.tensor(
+                    np.concatenate([np.flatnonzero(np.array(ep) == ids[j]) for j in d])
+                )
+                means.append(sum(ref_nll(logits[k][idx], target[k][idx], k, t[k]) for k in hs))
+            lo, hi = np.percentile(means, [2.5, 97.5])
+            r = by_head[h]
+            assert (r[f"nll_{when}_lo"], r[f"nll_{when}_hi"]) == pytest.approx((lo, hi), rel=1e-7)
+            assert r[f"nll_{when}_lo"] <= r[f"nll_{when}"] <= r[f"nll_{when}_hi"]
+    assert all(by_head[h][f"nll_{w}_lo"] is None for h in HEADS[1:] for w in ("before", "after"))
 
     # the separable gripper: per-head mode gives it the shared T, and says so
     md = (out / "calibration.md").read_text()

@@ -637,3 +637,72 @@ def test_cross_validation_errors(folders, tmp_path, capsys):
         assert main(["failure", *base, *bad.split()]) == 2, bad
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and names in err[0], (bad, err)
+
+
+def _first_keyframe_rows(folder, split: str, seed: int, drop: int = 0) -> list[dict]:
+    """Regenerated-first-keyframe rows of a folder's episodes: every signal column noise but
+    the privileged distance, which is 10 cm on a failure and 2 cm on a success (plus noise)."""
+    from uatorchrl.studies.first_keyframe import FEATURE_SETS, FIRST_KEYFRAME_FILE
+
+    cols = sorted({c for f in FEATURE_SETS.values() for c in f})
+    rng = np.random.default_rng(seed)
+    rows = []
+    for e in load_rollouts(folder / split, split, STRATEGY).episodes[drop:]:
+        r = {"task": e["task"], "seed": e["seed"], "strategy": STRATEGY,
+             "success": e["success"], "matches_log": True}  # fmt: skip
+        r.update({c: float(rng.normal()) for c in cols})
+        r["privileged/expert_distance_cm"] = (2.0 if e["success"] else 10.0) + rng.normal()
+        rows.append(r)
+    (folder / "fk" / split).mkdir(parents=True, exist_ok=True)
+    log = EpisodeLog(folder / "fk" / split / FIRST_KEYFRAME_FILE)
+    log.write_many(rows)
+    log.close()
+    return rows
+
+
+def test_first_keyframe_part_in_the_report(folders, tmp_path):
+    calib = _first_keyframe_rows(folders, "calib", 5)
+    test = _first_keyframe_rows(folders, "test", 6)
+    out = tmp_path / "out"
+    args = [f"calib={folders / 'calib'}", f"test={folders / 'test'}", f"out={out}",
+            "bootstrap=0", f"first_keyframe={folders / 'fk'}"]  # fmt: skip
+    assert main(["failure", *args]) == 0
+    doc = json.loads((out / "uncertainty.json").read_text())
+    fk = doc["first_keyframe"]
+    assert (fk["calib_episodes"], fk["test_episodes"]) == (len(calib), len(test)) == (400, 240)
+    eh = fk["early_help"]
+    assert eh["calib_fit_episodes"] + eh["calib_ltt_episodes"] == 400
+    assert eh["test_episodes"] == 240 and {r["epsilon"] for r in eh["rows"]} == {0.1, 0.2, 0.3}
+    priv = doc["auroc_first_keyframe_privileged"]
+    want_priv = next(r for r in fk["rows"] if r["name"] == "privileged" and r["task_prior"])
+    assert priv["pooled"] == want_priv["auroc"] and "task_prior" in priv["features"]
+    # by hand: the expert's distance alone ranks the test failures (sklearn), as the row does
+    failed = [not r["success"] for r in test]
+    alone = roc_auc_score(failed, [r["privileged/expert_distance_cm"] for r in test])
+    assert alone > 0.95 and priv["pooled"] == pytest.approx(alone, abs=0.03)
+    heat = next(r for r in fk["rows"] if r["name"] == "heatmap" and not r["task_prior"])
+    assert heat["auroc"] < priv["pooled"] - 0.2  # noise signals: far below the reference
+    md = (out / "uncertainty.md").read_text()
+    assert "## Before the first move" in md and "| privileged | yes |" in md
+
+    # rows that are not these episodes', or not their observation, or missing: one clear error
+    bad = tmp_path / "bad"
+    for split, rows in (("calib", calib), ("test", test[1:])):
+        (bad / split).mkdir(parents=True)
+        log = EpisodeLog(bad / split / "first_keyframe.jsonl")
+        log.write_many(rows)
+        log.close()
+    with pytest.raises(ConfigError, match="covers 239 of the 240 test episodes"):
+        failure_report(folders / "calib", folders / "test", tmp_path / "o2", bootstrap=0,
+                       figures=False, first_keyframe=bad)  # fmt: skip
+    log = EpisodeLog(bad / "test" / "first_keyframe.jsonl")
+    log.write_many([{**test[0], "matches_log": False}])
+    log.close()
+    with pytest.raises(ConfigError, match="did not see their episode's observation"):
+        failure_report(folders / "calib", folders / "test", tmp_path / "o2", bootstrap=0,
+                       figures=False, first_keyframe=bad)  # fmt: skip
+    with pytest.raises(ConfigError, match="no rows in"):
+        failure_report(folders / "calib", folders / "test", tmp_path / "o2", bootstrap=0,
+                       figures=False, first_keyframe=tmp_path / "nowhere")  # fmt: skip
+    with pytest.raises(ConfigError, match="needs test rollouts"):
+        failure_report(folders / "calib", None, tmp_path / "o2", first_keyframe=folders / "fk")

@@ -316,9 +316,12 @@ class CalibrateConfig:
         "episode folds for the cross-validated held-out NLL (shared, per-head, T=1); 0: off", 5
     )
     bootstrap: int = _help(
-        "episode-bootstrap resamples for the translation ECE's 95% interval; 0: off", 2000
+        "episode-bootstrap resamples for the 95% intervals (translation ECE; translation and "
+        "joint NLL); 0: off",
+        2000,
     )
     batch: int = _help("keyframes per forward pass", 8)
+    plots: bool = _help("reliability diagrams under <out>/reliability (false: tables only)", True)
     compare_temperatures: str | None = _help(
         "another temperatures.json (e.g. the nominal one) to report on these demos too", None
     )
@@ -681,6 +684,12 @@ class FailureConfig:
     seed: int = _help("seed of the held-out draw and the bootstraps", 0)
     conformal: ConformalSetsConfig = _help(
         "conformal voxel sets of the expert keyframes", factory=ConformalSetsConfig
+    )
+    first_keyframe: str | None = _help(
+        "folder of the same episodes' regenerated first keyframes (scripts/first_keyframe.py): "
+        "adds the epistemic and privileged first-keyframe predictors and help before the first "
+        "move; null: off",
+        None,
     )
     threads: int | None = _help("torch CPU threads", None)
 

@@ -46,6 +46,7 @@ __all__ = [
     "joint_confidence_correct",
     "maximum_calibration_error",
     "negative_log_likelihood",
+    "sample_nll",
 ]
 
 # Elements of one working chunk: 2**22 float32 = 16 MiB, i.e. 4 rows of a 100**3 translation head.
@@ -336,6 +337,22 @@ def negative_log_likelihood(logits: torch.Tensor, target: torch.Tensor, head: st
         True
     """
     return _nll(_row_stats(logits, target, head))
+
+
+def sample_nll(logits: torch.Tensor, target: torch.Tensor, head: str) -> torch.Tensor:
+    """Each sample's cross-entropy of a head (rotation: the sum of its 3 axis CEs), float64.
+
+    Its mean is :func:`negative_log_likelihood`; per sample, it is what an episode bootstrap
+    resamples.
+
+    Examples:
+        >>> import math, torch
+        >>> nll = sample_nll(torch.tensor([[0.0, 0.0], [2.0, 0.0]]), torch.tensor([0, 0]), "gripper")
+        >>> [round(float(v), 4) for v in nll], round(math.log(1 + math.exp(-2)), 4)
+        ([0.6931, 0.1269], 0.1269)
+    """
+    stats = _row_stats(logits, target, head)
+    return -stats.log_p_target.reshape(-1, stats.sub).sum(dim=-1)
 
 
 def brier_score(logits: torch.Tensor, target: torch.Tensor, head: str) -> float:

@@ -10,16 +10,19 @@ with ``per_head``), and report NLL / ECE before and after. Writes under ``out`` 
   ``uatorchrl evaluate`` loads for ``ua-calibrated``;
 * ``calibration.csv``, ``calibration.json`` and ``calibration.md`` — per task and head:
   keyframes, T, accuracy, NLL and ECE before / after, and (see below) the held-out NLL of
-  ``T = 1``, the shared and the per-head ``T``, whether the head is separable, and for
-  translation the ECE's 95 % episode-bootstrap interval;
-* ``reliability/<task>_<head>.png`` — before / after reliability diagrams (translation, joint).
+  ``T = 1``, the shared and the per-head ``T``, whether the head is separable, for
+  translation the ECE's 95 % episode-bootstrap interval, and for translation and the joint
+  action the NLL's;
+* ``reliability/<task>_<head>.png`` — before / after reliability diagrams (translation, joint;
+  ``plots=false``: none).
 
 The in-sample "NLL after" cannot be worse than before (``T`` minimises it); whether a variant
 generalises is read from the cross-validated columns (:mod:`uatorchrl.calibration.cross_validation`):
 ``cv_nll_t1``, ``cv_nll_shared`` and ``cv_nll_per_head`` are the mean held-out NLL over ``folds``
 episode folds (``T`` fitted on the other folds; ``folds=0`` turns them off, ``null`` values).
 ``ece_{before,after}_{lo,hi}`` (translation rows) bound the ECE with a 95 % percentile interval
-of an episode-level bootstrap (``bootstrap`` resamples, seed 0; ``bootstrap=0`` turns it off).
+of an episode-level bootstrap (``bootstrap`` resamples, seed 0; ``bootstrap=0`` turns it off);
+``nll_{before,after}_{lo,hi}`` (translation and joint rows) bound the NLL with the same resamples.
 
 ``compare_temperatures=<temperatures.json>`` (e.g. the nominal temperatures, when these demos
 were recorded under a deployment variation) adds per row the other file's ``T`` and its NLL and
@@ -57,6 +60,7 @@ from uatorchrl.calibration.cross_validation import (
     MODES,
     HeadTemperatures,
     bootstrap_ece,
+    bootstrap_nll,
     cross_validate,
     fit_head_temperatures,
 )
@@ -144,6 +148,14 @@ def calibrate(cfg: CalibrateConfig) -> dict[str, Any]:
                     n_bins=cfg.bins,
                     temperature=t,
                 )
+        nll_boot: dict[tuple[str, str], tuple[float, float, float]] = {}
+        if cfg.bootstrap:  # NLL intervals of the translation head and of the joint action
+            for when, t in (("before", 1.0), ("after", temps)):
+                for head, hs in ((BOOTSTRAP_HEAD, BOOTSTRAP_HEAD), ("joint", HEADS)):
+                    nll_boot[when, head] = bootstrap_nll(
+                        cache.logits, cache.target, hs, ep_of, n_boot=cfg.bootstrap, seed=0,
+                        temperature=t,
+                    )  # fmt: skip
         compared, compared_boot = None, None
         if other is not None:
             t_other = other.temperature(task)
@@ -187,6 +199,10 @@ def calibrate(cfg: CalibrateConfig) -> dict[str, Any]:
                 b = boot.get(when) if head == BOOTSTRAP_HEAD else None
                 row[f"ece_{when}_lo"] = b[1] if b else None
                 row[f"ece_{when}_hi"] = b[2] if b else None
+            for when in ("before", "after"):
+                b = nll_boot.get((when, head))
+                row[f"nll_{when}_lo"] = max(b[1], 0.0) if b else None
+                row[f"nll_{when}_hi"] = max(b[2], 0.0) if b else None
             if compared is not None:
                 t_o = other.temperature(task)
                 row["temperature_compared"] = (
@@ -200,7 +216,7 @@ def calibrate(cfg: CalibrateConfig) -> dict[str, Any]:
                 row["ece_compared_lo"] = b[1] if b else None
                 row["ece_compared_hi"] = b[2] if b else None
             rows.append(row)
-        for head in PLOT_HEADS:
+        for head in PLOT_HEADS if cfg.plots else ():
             plot_reliability_diagram(
                 before[head].bins,
                 after[head].bins,
@@ -307,8 +323,9 @@ def _write_tables(rows: list[dict[str, Any]], out: Path, cfg: CalibrateConfig) -
         "temperature.",
         "",
         "| task | head | keyframes | T | accuracy | NLL before | NLL after | ECE before | ECE after "
-        "| CV NLL T=1 | CV NLL shared | CV NLL per-head | ECE before 95% CI | ECE after 95% CI |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| CV NLL T=1 | CV NLL shared | CV NLL per-head | ECE before 95% CI | ECE after 95% CI "
+        "| NLL before 95% CI | NLL after 95% CI |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         t = f"{r['temperature']:.3f}" if isinstance(r["temperature"], float) else "—"
@@ -318,15 +335,17 @@ def _write_tables(rows: list[dict[str, Any]], out: Path, cfg: CalibrateConfig) -
             f"| {r['task']} | {r['head']} | {r['keyframes']} | {t} | {r['accuracy']:.3f} | "
             f"{r['nll_before']:.3f} | {r['nll_after']:.3f} | {r['ece_before']:.3f} | "
             f"{r['ece_after']:.3f} | {_num(r['cv_nll_t1'])} | {_num(r['cv_nll_shared'])} | "
-            f"{_num(r['cv_nll_per_head'])} | {_ci(r, 'before')} | {_ci(r, 'after')} |"
+            f"{_num(r['cv_nll_per_head'])} | {_ci(r, 'before')} | {_ci(r, 'after')} | "
+            f"{_ci(r, 'before', 'nll')} | {_ci(r, 'after', 'nll')} |"
         )
     lines += [
         "",
         "CV NLL: mean held-out NLL over "
         + (f"{cv_folds} episode folds" if cv_folds else "episode folds (off: folds=0)")
         + " with T fitted on the other folds (per-head: separable heads get the fold's shared "
-        "T). ECE 95% CI: percentile interval of an episode-level bootstrap "
-        f"({cfg.bootstrap} resamples; translation only).",
+        "T). ECE and NLL 95% CI: percentile intervals of an episode-level bootstrap "
+        f"({cfg.bootstrap} resamples; the ECE's for translation, the NLL's for translation "
+        "and the joint action).",
     ]
     if any(r["separable"] for r in rows):
         lines += [
@@ -365,6 +384,6 @@ def _num(x: float | None) -> str:
     return "—" if x is None else f"{x:.3f}"
 
 
-def _ci(r: dict[str, Any], when: str) -> str:
-    lo, hi = r[f"ece_{when}_lo"], r[f"ece_{when}_hi"]
+def _ci(r: dict[str, Any], when: str, metric: str = "ece") -> str:
+    lo, hi = r.get(f"{metric}_{when}_lo"), r.get(f"{metric}_{when}_hi")
     return "—" if lo is None else f"[{lo:.3f}, {hi:.3f}]"

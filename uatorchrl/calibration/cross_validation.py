@@ -51,6 +51,7 @@ from uatorchrl.metrics import (
     calibration_bins,
     head_confidence_correct,
     negative_log_likelihood,
+    sample_nll,
 )
 from uatorchrl.modules.temperature_fit import _T_BOUNDS, TemperatureFit, fit_temperature
 
@@ -59,6 +60,7 @@ __all__ = [
     "SEPARABLE_T",
     "HeadTemperatures",
     "bootstrap_ece",
+    "bootstrap_nll",
     "cross_validate",
     "cross_validated_nll",
     "episode_folds",
@@ -442,6 +444,15 @@ def cross_validated_nll(
 # ---------------------------------------------------------------------------------------------
 
 
+def _resample_counts(n_e: int, n_boot: int, seed: int) -> np.ndarray:
+    """``[n_boot, n_e]``: how often each of ``n_e`` episodes is drawn in each resample
+    (``default_rng(seed).integers(0, n_e, size=(n_boot, n_e))``)."""
+    draws = np.random.default_rng(seed).integers(0, n_e, size=(n_boot, n_e))
+    return np.bincount(
+        (draws + n_e * np.arange(n_boot)[:, None]).ravel(), minlength=n_boot * n_e
+    ).reshape(n_boot, n_e)
+
+
 def bootstrap_ece(
     logits: Mapping[str, torch.Tensor],
     target: Mapping[str, torch.Tensor],
@@ -513,11 +524,69 @@ def bootstrap_ece(
     gap -= np.bincount(cell, weights=conf.numpy(), minlength=size)
     gap = gap.reshape(n_e, n_bins)  # per episode and bin: sum(correct) - sum(confidence)
     count = np.bincount(e_idx, minlength=n_e).astype(np.float64)
-    rng = np.random.default_rng(seed)
-    draws = rng.integers(0, n_e, size=(n_boot, n_e))
-    weights = np.bincount(
-        (draws + n_e * np.arange(n_boot)[:, None]).ravel(), minlength=n_boot * n_e
-    ).reshape(n_boot, n_e)
+    weights = _resample_counts(n_e, n_boot, seed)
     eces = np.abs(weights @ gap).sum(axis=1) / (weights @ count)
     lo, hi = np.percentile(eces, [2.5, 97.5])
     return float(bins.ece), float(lo), float(hi)
+
+
+def bootstrap_nll(
+    logits: Mapping[str, torch.Tensor],
+    target: Mapping[str, torch.Tensor],
+    heads: str | Sequence[str],
+    episode_of: Any,
+    n_boot: int = 2000,
+    seed: int = 0,
+    temperature: float | Mapping[str, float] = 1.0,
+) -> tuple[float, float, float]:
+    """The mean NLL of a head (or of several heads summed: the joint action's NLL) with a 95 %
+    percentile interval from an episode (cluster) bootstrap.
+
+    The resampling is :func:`bootstrap_ece`'s (the same ``seed`` draws the same episodes): each
+    resample takes ``E`` of the ``E`` episodes with replacement and *all* keyframes of each, and
+    its NLL is the mean over the drawn keyframes.
+
+    Args:
+        logits: head -> raw logits.
+        target: head -> labels.
+        heads: one head, or the heads whose NLLs are summed per keyframe (e.g. all four).
+        episode_of: ``[N]`` episode id of each keyframe.
+        n_boot: bootstrap resamples, at least 1.
+        seed: seed of the numpy ``Generator``.
+        temperature: divide the logits by it first; a mapping gives each head its own.
+
+    Returns:
+        ``(nll, lo, hi)``: the full-sample mean NLL and the 2.5 / 97.5 percentiles.
+
+    Raises:
+        ValueError: ``n_boot < 1``, a non-positive temperature, a head without logits, or
+            mismatched episode ids.
+
+    Examples:
+        >>> import torch
+        >>> z, y = torch.zeros(4, 2), torch.tensor([0, 1, 0, 1])
+        >>> nll, lo, hi = bootstrap_nll({"gripper": z}, {"gripper": y}, "gripper", [0, 0, 1, 1])
+        >>> round(nll, 4), round(lo, 4), round(hi, 4)  # every keyframe costs log 2
+        (0.6931, 0.6931, 0.6931)
+    """
+    if isinstance(n_boot, bool) or not isinstance(n_boot, int) or n_boot < 1:
+        raise ValueError(f"n_boot must be an integer >= 1, got {n_boot!r}")
+    heads = [heads] if isinstance(heads, str) else list(heads)
+    per = np.zeros(0)
+    for head in heads:
+        if head not in logits or head not in target:
+            raise ValueError(f"head {head!r} has no logits or no target; heads: {list(logits)}")
+        t = temperature[head] if isinstance(temperature, Mapping) else temperature
+        if not (isinstance(t, (int, float)) and 0.0 < float(t) < math.inf):
+            raise ValueError(f"temperature must be a finite number > 0, got {t!r}")
+        nll = sample_nll(_scaled(logits[head], float(t)), target[head], head).numpy()
+        per = nll if per.size == 0 else per + nll
+    ep, ids = _episodes(episode_of, int(per.size))
+    e_idx = np.searchsorted(ids, ep)
+    n_e = len(ids)
+    total = np.bincount(e_idx, weights=per, minlength=n_e)
+    count = np.bincount(e_idx, minlength=n_e).astype(np.float64)
+    weights = _resample_counts(n_e, n_boot, seed)
+    means = (weights @ total) / (weights @ count)
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    return float(per.mean()), float(lo), float(hi)

@@ -82,6 +82,7 @@ from uatorchrl.evaluation.store import (
     RUN_FILE,
     current_rows,
     log_files,
+    log_lines,
     read_episodes,
     read_keyframes,
 )
@@ -102,6 +103,7 @@ __all__ = [
     "demo_translation_logits",
     "failure",
     "failure_report",
+    "first_keyframe_part",
     "load_rollouts",
 ]
 
@@ -618,6 +620,7 @@ def failure_report(
     cv_folds: int = 0,
     cv_C: Sequence[float] = (0.1, 1.0, 10.0),
     cv_weightings: Sequence[str] = ("keyframe", "episode"),
+    first_keyframe: str | os.PathLike | None = None,
 ) -> dict[str, Any]:
     """Fit the success predictor on calib rollouts, judge it on test rollouts, write the report.
 
@@ -655,6 +658,10 @@ def failure_report(
             ``cv_weightings`` by :func:`choose_fit_by_cv` on the fit episodes (the report's
             ``fit_choice``; the given ``C`` and ``weighting`` are then not used); ``0``: as given.
         cv_C, cv_weightings: the grid of ``cv_folds``.
+        first_keyframe: a folder of regenerated first keyframes of these calib and test
+            episodes (``scripts/first_keyframe.py``): adds ``first_keyframe`` (predictors with
+            the epistemic signals, help before the first move) and
+            ``auroc_first_keyframe_privileged`` (:func:`first_keyframe_part`).
 
     Returns:
         The ``uncertainty.json`` document.
@@ -693,6 +700,8 @@ def failure_report(
             f"epsilons must be a non-empty list in (0, 1) and delta in (0, 1), got "
             f"epsilons={epsilons}, delta={delta}"
         )
+    if first_keyframe is not None and test_dir is None:
+        raise ConfigError("first_keyframe needs test rollouts to judge on; set test= or drop it")
     calib = load_rollouts(calib_dir, "calib", strategy)
     test = None if test_dir is None else load_rollouts(test_dir, "test", strategy)
     if test is not None:
@@ -921,9 +930,74 @@ def failure_report(
             "conformal": dict(conformal_inputs or {}),
         },
     }
+    if first_keyframe is not None:
+        doc.update(first_keyframe_part(first_keyframe, strategy, calib.episodes, test.episodes))
+        doc["inputs"]["first_keyframe"] = {"folder": str(first_keyframe)}
     (out / REPORT_FILE).write_text(json.dumps(doc, indent=1, allow_nan=False))
     (out / TABLES_FILE).write_text(_markdown(doc))
     return doc
+
+
+def first_keyframe_part(
+    folder: str | os.PathLike,
+    strategy: str,
+    calib_episodes: Sequence[Mapping[str, Any]],
+    test_episodes: Sequence[Mapping[str, Any]],
+) -> dict[str, Any]:
+    """The report's part from regenerated first keyframes (``scripts/first_keyframe.py``'s
+    ``<folder>/{calib,test}/first_keyframe.jsonl``): the first-keyframe predictors with the
+    epistemic signals and the privileged reference
+    (:func:`~uatorchrl.studies.first_keyframe.first_keyframe_report`) and help before the first
+    move (:func:`~uatorchrl.studies.first_keyframe.early_help_report`).
+
+    Raises:
+        ConfigError: a split without rows, rows of another strategy, a row whose observation was
+            not its episode's, or rows that do not cover exactly the report's episodes.
+    """
+    from uatorchrl.studies.first_keyframe import (
+        FIRST_KEYFRAME_FILE,
+        early_help_report,
+        first_keyframe_report,
+    )
+
+    rows = {}
+    for split, episodes in (("calib", calib_episodes), ("test", test_episodes)):
+        path = Path(folder) / split / FIRST_KEYFRAME_FILE
+        got = [json.loads(x) for x in log_lines(path)]
+        fix = f"run `python scripts/first_keyframe.py --out {folder}` to regenerate them"
+        if not got:
+            raise ConfigError(f"first_keyframe: no rows in {path}; {fix}")
+        other = sorted({r["strategy"] for r in got} - {strategy})
+        if other:
+            raise ConfigError(
+                f"first_keyframe: {path} holds rows of {other}, not {strategy}; {fix}"
+            )
+        bad = [(r["task"], r["seed"]) for r in got if not r["matches_log"]]
+        if bad:
+            raise ConfigError(
+                f"first_keyframe: {len(bad)} rows of {path} did not see their episode's "
+                f"observation (first: {bad[0]}); {fix}"
+            )
+        want = {(e["task"], int(e["seed"])) for e in episodes}
+        have = {(r["task"], int(r["seed"])) for r in got}
+        if have != want:
+            raise ConfigError(
+                f"first_keyframe: {path} covers {len(have & want)} of the {len(want)} {split} "
+                f"episodes (and {len(have - want)} others); {fix}"
+            )
+        rows[split] = got
+    fk = first_keyframe_report(rows["calib"], rows["test"])
+    fk["early_help"] = early_help_report(rows["calib"], rows["test"])
+    priv = next(r for r in fk["rows"] if r["name"] == "privileged" and r["task_prior"])
+    return {
+        "first_keyframe": fk,
+        # what no deployed policy sees (the expert's first target): a bound on the observation
+        "auroc_first_keyframe_privileged": {
+            "pooled": priv["auroc"],
+            "within_task_mean": priv["auroc_within_task"]["mean"],
+            "features": priv["features"],
+        },
+    }
 
 
 def _calib_counts(calib, fit_part, ltt_part, held) -> dict[str, Any]:
@@ -1379,6 +1453,7 @@ def failure(cfg: FailureConfig) -> dict[str, Any]:
         cv_folds=cfg.cv_folds,
         cv_C=cfg.cv_C,
         cv_weightings=cfg.cv_weightings,
+        first_keyframe=cfg.first_keyframe,
     )
 
 
@@ -1417,6 +1492,47 @@ def _fit_choice_lines(fc: Mapping[str, Any] | None) -> list[str]:
         ],
         "",
     ]
+
+
+def _first_keyframe_lines(doc: Mapping[str, Any]) -> list[str]:
+    fk = doc.get("first_keyframe")
+    if not fk:
+        return []
+    lines = [
+        "",
+        "## Before the first move (regenerated first keyframes)",
+        "",
+        f"Fitted on {fk['calib_episodes']} calib episodes (C by cross-validation), judged on "
+        f"{fk['test_episodes']} test episodes. The privileged row sees the expert's first target "
+        "(no deployed policy does): it bounds what the observation can carry.",
+        "",
+        "| predictor | task prior | AUROC | AUROC within task (mean) | TPR at FPR 10 % |",
+        "|---|---|---:|---:|---:|",
+    ]
+    for r in fk["rows"]:
+        lines.append(
+            f"| {r['name']} | {'yes' if r['task_prior'] else 'no'} | {_f(r['auroc'])} | "
+            f"{_f(r['auroc_within_task']['mean'])} | {_f(r['tpr_at_fpr10'])} |"
+        )
+    eh = fk.get("early_help") or {}
+    lines += [
+        "",
+        f"Help before keyframe 0 (Learn then Test on {eh.get('calib_ltt_episodes')} held-out "
+        "calib episodes; every hand-over at keyframe 0):",
+        "",
+        "| predictor | epsilon | certified | test accepted | test failure rate among accepted "
+        "[95 % CI] |",
+        "|---|---:|---|---:|---|",
+    ]
+    for r in eh.get("rows", []):
+        ci = r["test_failure_rate_accepted_ci95"]
+        lines.append(
+            f"| {r['name']} | {r['epsilon']:g} | {'yes' if r['valid'] else 'no'} | "
+            f"{_f(r['test_accepted_share'])} | {_f(r['test_failure_rate_accepted'])}"
+            + (f" [{_f(ci[0])}, {_f(ci[1])}]" if ci else "")
+            + " |"
+        )
+    return lines
 
 
 def _markdown(doc: Mapping[str, Any]) -> str:
@@ -1477,6 +1593,7 @@ def _markdown(doc: Mapping[str, Any]) -> str:
             + f" | {_f(r.get('test_help_keyframe_median'))} | "
             f"{_f(r.get('test_help_early_share_of_failures'))} |"
         )
+    lines += _first_keyframe_lines(doc)
     lines += [
         "",
         "## Ablation (each row fitted on the same calib episodes)",

@@ -1,0 +1,131 @@
+"""Over- and under-confident policies: every policy's temperatures per task (shared and per head)
+with its NLL and translation ECE before / after calibration and their episode-bootstrap
+intervals, in one table and one figure (T against training length).
+
+Each policy is calibrated twice on the calib demos (``uatorchrl calibrate``, shared T and
+``per_head=true``, no reliability plots) into ``outputs/regimes/<name>/{shared,per_head}``; a
+folder that already holds its ``calibration.json`` is read, not refitted (an interrupted run
+resumes). Writes ``docs/results/regimes.json`` (key ``policies``; other keys, e.g. a study's
+``comparisons``, are kept), ``docs/results/regimes.md`` and
+``docs/results/temperature_vs_training.png``.
+
+Usage::
+
+    python scripts/regimes.py                       # the ten-task snapshots and every fine-tune one
+    python scripts/regimes.py --finetune runs/overconfident --finetune-from 6000
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import re
+from pathlib import Path
+
+from uatorchrl.calibration.calibrate import calibrate
+from uatorchrl.config import CalibrateConfig, load_config
+from uatorchrl.machine import machine_summary
+from uatorchrl.studies.regimes import calibration_summary, temperature_figure
+
+ROOT = Path(__file__).resolve().parents[1]
+STUDY_TASKS = ["PickCube-v1", "PushCube-v1", "PullCube-v1", "StackCube-v1", "LiftPegUpright-v1",
+               "PlaceSphere-v1", "PullCubeTool-v1", "StackPyramid-v1"]  # fmt: skip
+BASE = [  # the ten-task run's snapshots (batch 8, augmentation on)
+    ("ten_task_step1500", 1500, "checkpoints/ten_task/policy_step1500.pt"),
+    ("ten_task_step3000", 3000, "checkpoints/ten_task/policy_step3000.pt"),
+    ("ten_task", 6000, "checkpoints/ten_task/policy.pt"),
+]
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _finetune(folder: Path, start: int) -> list[tuple[str, int, str]]:
+    """A fine-tuning run's exported snapshots and final policy, in step order."""
+    import torch
+
+    found = {}
+    for p in folder.glob("policy_step*.pt"):
+        found[int(re.fullmatch(r"policy_step(\d+)", p.stem).group(1))] = p
+    if (folder / "policy.pt").is_file():  # the final policy: the step its run ended at
+        ckpt = torch.load(folder / "checkpoint.pt", map_location="cpu", weights_only=False)
+        if int(ckpt["step"]) == int(ckpt["args"]["steps"]):  # else policy.pt is an older leg's
+            found.setdefault(int(ckpt["step"]), folder / "policy.pt")
+    return [(f"{folder.name}_step{s}", start + s, str(found[s].relative_to(ROOT)))
+            for s in sorted(found)]  # fmt: skip
+
+
+def _calibrated(name: str, checkpoint: str, per_head: bool, out_root: Path) -> Path:
+    out = out_root / name / ("per_head" if per_head else "shared")
+    if not (out / "calibration.json").is_file():
+        over = [f"checkpoint={ROOT / checkpoint}", f"out={out}", f"per_head={per_head}",
+                "plots=false", "threads=2"]  # fmt: skip
+        calibrate(load_config(CalibrateConfig, overrides=over))
+    return out
+
+
+def _table(policies: list[dict]) -> str:
+    lines = [
+        "| policy | steps | task | T shared | T per head (tr / rot / grip / coll) | joint NLL "
+        "before [95% CI] | after [95% CI] | translation ECE before [95% CI] | after [95% CI] |",
+        "|---|---:|---|---:|---|---|---|---|---|",
+    ]
+
+    def ci(v, c):
+        return (
+            "—" if v is None else f"{v:.3f}" + ("" if c is None else f" [{c[0]:.3f}, {c[1]:.3f}]")
+        )
+
+    for p in policies:
+        for task in STUDY_TASKS:
+            e = p["calibration"]["tasks"][task]
+            ph = e["temperature_per_head"]
+            heads = "—" if ph is None else " / ".join(f"{ph[h]:.2f}" for h in
+                                                      ("translation", "rotation", "gripper", "collision"))  # fmt: skip
+            lines.append(
+                f"| {p['name']} | {p['training_steps']} | {task.removesuffix('-v1')} | "
+                f"{e['temperature']:.2f} | {heads} | {ci(e['nll_before'], e['nll_before_ci95'])} | "
+                f"{ci(e['nll_after'], e['nll_after_ci95'])} | "
+                f"{ci(e['ece_before'], e['ece_before_ci95'])} | {ci(e['ece_after'], e['ece_after_ci95'])} |"
+            )  # fmt: skip
+    return "\n".join(lines)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--finetune", nargs="*", default=["runs/overconfident"],
+                   help="fine-tuning run folders (their policy_step<N>.pt snapshots)")  # fmt: skip
+    p.add_argument("--finetune-from", type=int, default=6000,
+                   help="the steps of the policy they were fine-tuned from")  # fmt: skip
+    p.add_argument("--out", default="outputs/regimes")
+    p.add_argument("--results", default="docs/results/regimes.json")
+    a = p.parse_args()
+    todo = [("ten-task run", *b) for b in BASE]
+    for folder in a.finetune:
+        todo += [("fine-tune", *f) for f in _finetune(ROOT / folder, a.finetune_from)]
+    policies = []
+    for run, name, steps, ckpt in todo:
+        shared = _calibrated(name, ckpt, False, ROOT / a.out)
+        heads = _calibrated(name, ckpt, True, ROOT / a.out)
+        summary = calibration_summary(shared, heads, tasks=STUDY_TASKS)
+        policies.append({
+            "name": name, "run": run, "training_steps": steps, "checkpoint": ckpt,
+            "checkpoint_sha256": _sha256(ROOT / ckpt), "calibration": summary,
+        })  # fmt: skip
+        c = summary["tasks_above"]
+        print(f"{name}: median T {summary['median_temperature']:.3f}, T > {c['threshold']} on "
+              f"{c['count']} of {c['of']} study tasks")  # fmt: skip
+    results = ROOT / a.results
+    doc = json.loads(results.read_text()) if results.is_file() else {}
+    doc.update({"study_tasks": STUDY_TASKS, "policies": policies, "machine": machine_summary()})
+    results.write_text(json.dumps(doc, indent=1) + "\n")
+    results.with_suffix(".md").write_text(_table(policies) + "\n")
+    fig = temperature_figure(policies, results.parent / "temperature_vs_training.png",
+                             tasks=STUDY_TASKS)  # fmt: skip
+    print(f"-> {results}, {fig}")
+
+
+if __name__ == "__main__":
+    main()
