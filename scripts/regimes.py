@@ -2,10 +2,11 @@
 with its NLL and translation ECE before / after calibration and their episode-bootstrap
 intervals, in one table and one figure (T against training length).
 
-Each policy is calibrated twice on the calib demos (``uatorchrl calibrate``, shared T and
-``per_head=true``, no reliability plots) into ``outputs/regimes/<name>/{shared,per_head}``; a
-folder that already holds its ``calibration.json`` is read, not refitted (an interrupted run
-resumes). Writes ``docs/results/regimes.json`` (key ``policies``; other keys, e.g. a study's
+Each policy is calibrated on the calib demos (``uatorchrl calibrate``, shared T, no reliability
+plots) into ``outputs/ten_task/regimes/<name>/shared`` (tracked), the ten-task snapshots also with
+``per_head=true`` (``.../per_head``); of the fine-tuning snapshots only the chosen one
+(``--chosen``) has per-head temperatures, from its shipped calibration. A folder that already
+holds its ``calibration.json`` is read, not refitted (an interrupted run resumes). Writes ``docs/results/regimes.json`` (key ``policies``; other keys, e.g. a study's
 ``comparisons``, are kept), ``docs/results/regimes.md`` and
 ``docs/results/temperature_vs_training.png``.
 
@@ -99,20 +100,32 @@ def main() -> None:
                    help="fine-tuning run folders (their policy_step<N>.pt snapshots)")  # fmt: skip
     p.add_argument("--finetune-from", type=int, default=6000,
                    help="the steps of the policy they were fine-tuned from")  # fmt: skip
-    p.add_argument("--out", default="outputs/regimes")
+    p.add_argument("--chosen", default="checkpoints/overconfident",
+                   help="the shipped over-confident policy's folder: its snapshot's per-head "
+                   "temperatures are read from <chosen>/calibration/per_head")  # fmt: skip
+    p.add_argument("--out", default="outputs/ten_task/regimes")
     p.add_argument("--results", default="docs/results/regimes.json")
     a = p.parse_args()
     todo = [("ten-task run", *b) for b in BASE]
     for folder in a.finetune:
         todo += [("fine-tune", *f) for f in _finetune(ROOT / folder, a.finetune_from)]
+    chosen = ROOT / a.chosen / "policy.pt"
+    chosen_sha = _sha256(chosen) if chosen.is_file() else None
     policies = []
     for run, name, steps, ckpt in todo:
         shared = _calibrated(name, ckpt, False, ROOT / a.out)
-        heads = _calibrated(name, ckpt, True, ROOT / a.out)
+        sha = _sha256(ROOT / ckpt)
+        if run != "fine-tune":
+            heads = _calibrated(name, ckpt, True, ROOT / a.out)
+        elif sha == chosen_sha:  # per head for the chosen snapshot only (12 min a calibration)
+            heads = ROOT / a.chosen / "calibration" / "per_head"
+            heads = heads if (heads / "calibration.json").is_file() else None
+        else:
+            heads = None
         summary = calibration_summary(shared, heads, tasks=STUDY_TASKS)
         policies.append({
             "name": name, "run": run, "training_steps": steps, "checkpoint": ckpt,
-            "checkpoint_sha256": _sha256(ROOT / ckpt), "calibration": summary,
+            "checkpoint_sha256": sha, "calibration": summary,
         })  # fmt: skip
         c = summary["tasks_above"]
         print(f"{name}: median T {summary['median_temperature']:.3f}, T > {c['threshold']} on "

@@ -44,6 +44,15 @@
 #   tuned_report     docs/results/tuned_study.json and its gain-per-task figure
 #   failure_cv       the success predictor, settings by cross-validation on calib rollouts, its
 #                    ECE on the global arm's test episodes -> docs/results/uncertainty_cv.json
+# The fourth study (docs/study-plan.md, "calibration of an over-confident policy"):
+#   oc_train         fine-tune the ten-task model on 10 train demos per task without augmentation
+#                    (OC_RUN, default runs/overconfident; OC_STEPS, default 6000)
+#   oc_calibrate     every snapshot's temperatures -> docs/results/regimes.json, the T figure
+#   oc_choose        the first snapshot with T > 1.5 on 4 of 8 study tasks -> OC/policy.pt and
+#                    its calibration (OC, default checkpoints/overconfident)
+#   oc_select        the selector: offline sweep, online check on calib seeds 1,000,600-619
+#   oc_study         greedy, ua-uncalibrated, ua-calibrated on test seeds 2,000,400-499
+#   oc_report        docs/results/overconfident_study.json
 # The var_* stages from var_calib_demos on take VARIATION (default distractors); run them again
 # with VARIATION=$(cat outputs/ten_task/variations/second_variation) if var_choose names one.
 # Environment: CKPT, CAL, OUT, RESULTS (below), NICE (default 0), WORKERS (collector workers,
@@ -414,6 +423,73 @@ stage_tuned_report() {
     secondary_seeds=100 profile="$CAL/profile.json" out="$RESULTS/tuned_study.json"
 }
 
+# The fourth study (docs/study-plan.md, "calibration of an over-confident policy").
+OC_RUN=${OC_RUN:-runs/overconfident}
+OC=${OC:-checkpoints/overconfident}
+OC_OUT=$OUT/overconfident
+OC_STEPS=${OC_STEPS:-6000}
+
+stage_oc_train() {
+  # the ten-task model fine-tuned on 10 train demos per task, no augmentation, a snapshot every
+  # 300 steps; resumes from its last checkpoint
+  local snaps
+  snaps=$(py "import sys; n=int(sys.argv[1]); print('[' + ','.join(f'{k * 300 / n:.6g}' for k in range(1, n // 300)) + ']')" "$OC_STEPS")
+  run "$U" train init="$CKPT" "tasks=[all]" episodes_per_task=10 augment=false bf16=false lr=5e-4 \
+    lr_schedule=constant steps="$OC_STEPS" "snapshots=$snaps" val_every=300 checkpoint_every=25 \
+    threads=2 progress=false out="$OC_RUN" resume=true
+}
+
+stage_oc_calibrate() {
+  # every snapshot's temperatures (shared and per head), the T-vs-training table and figure
+  run "$BIN/python" scripts/regimes.py --finetune "$OC_RUN" --finetune-from "$STEPS"
+}
+
+stage_oc_choose() {
+  # the plan's rule: the first snapshot with shared T > 1.5 on at least 4 of the 8 study tasks
+  local chosen
+  mapfile -t chosen < <(py "import json,sys
+ps=[p for p in json.load(open(sys.argv[1]))['policies'] if p['run'] == 'fine-tune']
+ok=[p for p in sorted(ps, key=lambda p: p['training_steps'])
+    if p['calibration']['tasks_above']['count'] >= 4]
+assert ok, 'no snapshot has T > 1.5 on 4 of the 8 study tasks yet: train on (oc_train)'
+print(ok[0]['checkpoint']); print(ok[0]['name'])" "$RESULTS/regimes.json")
+  mkdir -p "$OC/calibration"
+  [ -f "$OC/policy.pt" ] || cp "${chosen[0]}" "$OC/policy.pt"
+  # its shared temperatures are the ones fitted when it was chosen (oc_calibrate's folder)
+  [ -f "$OC/calibration/temperatures.json" ] ||
+    cp "$OUT/regimes/${chosen[1]}/shared/"* "$OC/calibration/"
+  [ -f "$OC/calibration/per_head/temperatures.json" ] ||
+    run "$U" calibrate write_shipped=true checkpoint="$OC/policy.pt" per_head=true plots=false \
+      out="$OC/calibration/per_head"
+  run "$BIN/python" scripts/regimes.py --finetune "$OC_RUN" --finetune-from "$STEPS" --chosen "$OC"
+}
+
+stage_oc_select() {
+  # the selector chosen as the first study chose it, on calib data only (calib seeds 1,000,600+)
+  [ -f "$OC/calibration/selector.json" ] || run "$U" sweep write_shipped=true checkpoint="$OC/policy.pt" \
+    "tasks=$(kept_tasks)" "taus=[1.5,2,3,5]" "search_sizes=[10,20]" "betas=[0.3,0.5]" \
+    "region_thresholds=[0.05]" released=true "temperature_modes=[shared,per_head]" \
+    out="$OC/calibration/selector.json"
+  run "$U" online-check write_shipped=true checkpoint="$OC/policy.pt" \
+    selector_file="$OC/calibration/selector.json" temperatures="$OC/calibration/temperatures.json" \
+    per_head_temperatures="$OC/calibration/per_head/temperatures.json" "tasks=$(kept_tasks)" \
+    seed_offset=600 workers="$WORKERS" max_keyframes_per_task="$CUTS" out="$OC_OUT/online_check"
+}
+
+stage_oc_study() {
+  run "$U" evaluate checkpoint="$OC/policy.pt" selector_file="$OC/calibration/selector.json" \
+    temperatures="$(CAL="$OC/calibration" winner_temperatures)" "tasks=$(kept_tasks)" \
+    seed_offset=400 episodes=100 "strategies=[greedy,ua-uncalibrated,ua-calibrated]" \
+    "${POOL[@]}" out="$OC_OUT/study"
+}
+
+stage_oc_report() {
+  run "$U" study write_shipped=true \
+    "arms=[greedy=$OC_OUT/study,ua-calibrated=$OC_OUT/study,ua-uncalibrated=$OC_OUT/study]" \
+    "primary=[ua-calibrated vs ua-uncalibrated]" "secondary=[ua-calibrated vs greedy]" \
+    temperatures="$(CAL="$OC/calibration" winner_temperatures)" out="$RESULTS/overconfident_study.json"
+}
+
 ALL=(policy calib_demos calibrate sweep online screen calib_rollouts failure_calib study released
   quality report test_demos failure)
 stages=("$@")
@@ -422,7 +498,8 @@ for s in "${stages[@]}"; do
   if ! declare -F "stage_$s" >/dev/null; then
     echo "unknown stage '$s'; stages: ${ALL[*]}; var_experts var_degradation var_choose" \
       "var_calib_demos var_calibrate var_sweep var_online var_study var_report;" \
-      "tune tune_freeze tuned_study tuned_global tuned_report failure_cv" >&2
+      "tune tune_freeze tuned_study tuned_global tuned_report failure_cv;" \
+      "oc_train oc_calibrate oc_choose oc_select oc_study oc_report" >&2
     exit 2
   fi
 done

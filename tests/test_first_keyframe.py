@@ -136,6 +136,20 @@ def test_first_keyframe_report_against_a_hand_refit():
         assert r["auroc_within_task"]["per_task"][t] == pytest.approx(want, abs=1e-9)
     fpr, tpr, _ = roc_curve(failed, risk)
     assert r["tpr_at_fpr10"] == pytest.approx(tpr[fpr <= 0.1].max(), abs=1e-9)
+    # each signal alone, no fit: its direction from calib, sklearn's AUROCs on test
+    sig = {q["signal"]: q for q in doc["signals"]}
+    assert set(sig) == {c for f in sets.values() for c in f}
+    fc = np.array([not q["success"] for q in calib])
+    for col, q in sig.items():
+        vc = np.array([np.nan if x[col] is None else x[col] for x in calib], float)
+        vt = np.array([np.nan if x[col] is None else x[col] for x in test], float)
+        mc, mt = np.isfinite(vc), np.isfinite(vt)
+        sign = 1.0 if roc_auc_score(fc[mc], vc[mc]) >= 0.5 else -1.0
+        assert q["larger_means_failure"] is (sign > 0) and q["test_rows"] == int(mt.sum())
+        assert q["auroc"] == pytest.approx(roc_auc_score(failed[mt], sign * vt[mt]), abs=1e-9)
+        want = np.mean([roc_auc_score(failed[mt & (tasks == t)], sign * vt[mt & (tasks == t)])
+                        for t in "ABC"])  # fmt: skip
+        assert q["auroc_within_task_mean"] == pytest.approx(want, abs=1e-9)
 
 
 def _ltt_by_hand(risk, failed, eps, delta, min_accepted):

@@ -339,8 +339,10 @@ def first_keyframe_report(
 
     Returns:
         ``{"rows": [{"name", "features", "task_prior", "C", "cv_log_loss", "auroc",
-        "auroc_within_task": {"mean", "per_task"}, "tpr_at_fpr10"}], "calib_episodes",
-        "test_episodes"}``.
+        "auroc_within_task": {"mean", "per_task"}, "tpr_at_fpr10"}], "signals": [{"signal",
+        "larger_means_failure", "auroc", "auroc_within_task_mean", "test_rows"}],
+        "calib_episodes", "test_episodes"}``: ``signals`` ranks by each signal alone, no fit
+        (its direction read off calib).
 
     Examples:
         >>> rows = [{"task": t, "seed": i, "success": i % 3 == 0, "calibrated/max_prob": i / 9}
@@ -379,7 +381,43 @@ def first_keyframe_report(
             },
             "tpr_at_fpr10": tpr_at_fpr(risk, failed_t, 0.10),
         })  # fmt: skip
-    return {"rows": out, "calib_episodes": len(calib), "test_episodes": len(test)}
+    return {"rows": out, "signals": _signal_rows(calib, test, _sets(feature_sets)),
+            "calib_episodes": len(calib), "test_episodes": len(test)}  # fmt: skip
+
+
+def _signal_rows(calib, test, sets) -> list[dict[str, Any]]:
+    """Each signal alone, no fit: its value as the risk, its direction (does a larger value
+    mean failure?) read off the calib rows' pooled AUROC; on test the pooled AUROC and the
+    mean over tasks of the within-task AUROCs. Rows where the signal is undefined are left out."""
+    from uatorchrl.modules.success_predictor import auroc
+
+    def scores(rows, col):
+        v = np.array([np.nan if r.get(col) is None else float(r[col]) for r in rows])
+        f = np.array([not r["success"] for r in rows])
+        t = np.array([r["task"] for r in rows])
+        m = np.isfinite(v)
+        return v[m], f[m], t[m]
+
+    def defined(f) -> bool:
+        return bool(f.any() and not f.all())
+
+    out = []
+    for col in dict.fromkeys(c for _, feats, _ in sets for c in feats):
+        v_c, f_c, _ = scores(calib, col)
+        v_t, f_t, t_t = scores(test, col)
+        if not (defined(f_c) and defined(f_t)):
+            continue
+        sign = 1.0 if auroc(v_c, f_c).auroc >= 0.5 else -1.0
+        within = [auroc(sign * v_t[t_t == t], f_t[t_t == t]).auroc
+                  for t in sorted(set(t_t)) if defined(f_t[t_t == t])]  # fmt: skip
+        out.append({
+            "signal": col,
+            "larger_means_failure": sign > 0,
+            "auroc": auroc(sign * v_t, f_t).auroc,
+            "auroc_within_task_mean": float(np.mean(within)) if within else None,
+            "test_rows": int(v_t.size),
+        })  # fmt: skip
+    return out
 
 
 def early_help_report(
