@@ -49,7 +49,8 @@
 #                    (OC_RUN, default runs/overconfident; OC_STEPS, default 6000)
 #   oc_calibrate     every snapshot's temperatures -> docs/results/regimes.json, the T figure
 #   oc_choose        the first snapshot with T > 1.5 on 4 of 8 study tasks -> OC/policy.pt and
-#                    its calibration (OC, default checkpoints/overconfident)
+#                    its calibration (OC, default checkpoints/overconfident); then oc_calibrate
+#                    again adds its per-head temperatures to the table
 #   oc_select        the selector: offline sweep, online check on calib seeds 1,000,600-619
 #   oc_study         greedy, ua-uncalibrated, ua-calibrated on test seeds 2,000,400-499
 #   oc_report        docs/results/overconfident_study.json
@@ -461,7 +462,7 @@ print(ok[0]['checkpoint']); print(ok[0]['name'])" "$RESULTS/regimes.json")
   [ -f "$OC/calibration/per_head/temperatures.json" ] ||
     run "$U" calibrate write_shipped=true checkpoint="$OC/policy.pt" per_head=true plots=false \
       out="$OC/calibration/per_head"
-  run "$BIN/python" scripts/regimes.py --finetune "$OC_RUN" --finetune-from "$STEPS" --chosen "$OC"
+  echo "chosen: ${chosen[1]} -> $OC/policy.pt; run oc_calibrate again to add its per-head T" >&2
 }
 
 stage_oc_select() {

@@ -54,6 +54,8 @@ def study(tmp_path):
         "CAL": tmp_path / "cal",
         "OUT": tmp_path / "out",
         "RESULTS": tmp_path / "results",
+        "OC": tmp_path / "oc",
+        "OC_RUN": tmp_path / "oc_run",
     }
     log = tmp_path / "commands.jsonl"
     env = {**os.environ, **{k: str(v) for k, v in paths.items()}, "STAND_IN_LOG": str(log)}
@@ -295,3 +297,67 @@ def test_the_held_out_ece_stage_fits_by_cross_validation_on_calib_and_reads_the_
         "5", "[0.1,1.0,10.0]", "[keyframe,episode]")  # fmt: skip
     assert a["selective_risk"] == "max"
     assert (p["RESULTS"] / "uncertainty_cv.json").is_file()
+
+
+def test_the_fourth_study_s_stages_choose_the_registered_snapshot_and_seeds(study):
+    run, commands, p = study
+    oc, out, results = p["OC"], p["OUT"], p["RESULTS"]
+    res = run("oc_train")
+    assert res.returncode == 0, res.stderr
+    (train,) = commands()
+    a = _args(train)
+    assert train[0] == "train" and a["init"] == str(p["CKPT"]) and a["out"] == str(p["OC_RUN"])
+    assert (a["episodes_per_task"], a["augment"], a["lr_schedule"], a["steps"], a["resume"]) == (
+        "10", "false", "constant", "6000", "true")  # fmt: skip
+    snaps = yaml.safe_load(a["snapshots"])
+    assert [round(f * 6000) for f in snaps] == list(range(300, 6000, 300))
+    # the plan's rule: the first snapshot with T > 1.5 on at least 4 of the 8 study tasks
+    pols = []
+    for step, count in ((300, 2), (600, 4), (900, 6)):
+        ckpt = p["OC_RUN"] / f"policy_step{step}.pt"
+        ckpt.parent.mkdir(parents=True, exist_ok=True)
+        ckpt.write_bytes(b"step%d" % step)
+        name = f"oc_run_step{step}"
+        _write(out / "regimes" / name / "shared" / "temperatures.json", {"step": step})
+        pols.append({"run": "fine-tune", "name": name, "training_steps": 6000 + step,
+                     "checkpoint": str(ckpt),
+                     "calibration": {"tasks_above": {"count": count, "of": 8}}})  # fmt: skip
+    _write(results / "regimes.json", {"policies": pols[:1]})
+    res = run("oc_choose")
+    assert res.returncode != 0 and "no snapshot has T > 1.5" in res.stderr
+    assert not (oc / "policy.pt").exists()
+    _write(results / "regimes.json", {"policies": pols[::-1]})
+    res = run("oc_choose")
+    assert res.returncode == 0, res.stderr
+    assert (oc / "policy.pt").read_bytes() == b"step600"
+    assert json.loads((oc / "calibration" / "temperatures.json").read_text()) == {"step": 600}
+    (cal,) = commands()
+    a = _args(cal)
+    assert (
+        cal[0] == "calibrate" and a["per_head"] == "true" and a["checkpoint"] == f"{oc}/policy.pt"
+    )
+    # the selector on calib seeds 1,000,600+, then the test seeds 2,000,400-499
+    screened = {"PickCube-v1": 20, "PushCube-v1": 3, "PullCubeTool-v1": 0}
+    _write(out / "screen" / "results.json",
+           {"per_task": {t: {"greedy": {"episodes": 30, "success": s / 30}}
+                         for t, s in screened.items()}})  # fmt: skip
+    res = run("oc_select")
+    assert res.returncode == 0, res.stderr
+    sweep, online = commands()
+    assert sweep[0] == "sweep" and _args(sweep)["out"] == f"{oc}/calibration/selector.json"
+    o = _args(online)
+    assert online[0] == "online-check" and (o["split"] if "split" in o else "calib") == "calib"
+    assert (o["seed_offset"], o["tasks"]) == ("600", "[PickCube-v1,PushCube-v1]")
+    _write(oc / "calibration" / "selector.json", {"chosen": {"temperature_mode": "shared"}})
+    res = run("oc_study", "oc_report")
+    assert res.returncode == 0, res.stderr
+    ev, rep = commands()
+    e = _args(ev)
+    assert (e["split"] if "split" in e else "test", e["seed_offset"], e["episodes"]) == (
+        "test", "400", "100")  # fmt: skip
+    assert e["strategies"] == "[greedy,ua-uncalibrated,ua-calibrated]"
+    assert e["checkpoint"] == f"{oc}/policy.pt"
+    assert e["temperatures"] == f"{oc}/calibration/temperatures.json"
+    r = _args(rep)
+    assert r["primary"] == "[ua-calibrated vs ua-uncalibrated]"
+    assert r["secondary"] == "[ua-calibrated vs greedy]"
