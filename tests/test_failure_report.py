@@ -660,7 +660,15 @@ def _first_keyframe_rows(folder, split: str, seed: int, drop: int = 0) -> list[d
     return rows
 
 
-def test_first_keyframe_part_in_the_report(folders, tmp_path):
+def test_first_keyframe_part_in_the_report(folders, tmp_path, monkeypatch):
+    import functools
+
+    from uatorchrl.studies import first_keyframe as fk_mod
+
+    # one C and two folds: the wiring is under test here (the fits: tests/test_first_keyframe.py)
+    for name in ("first_keyframe_report", "early_help_report"):
+        fn = getattr(fk_mod, name)
+        monkeypatch.setattr(fk_mod, name, functools.partial(fn, Cs=(1.0,), folds=2))
     calib = _first_keyframe_rows(folders, "calib", 5)
     test = _first_keyframe_rows(folders, "test", 6)
     out = tmp_path / "out"

@@ -366,7 +366,9 @@ def first_keyframe_report(
         within = {}
         for t in sorted(set(tasks_t)):
             f = failed_t[tasks_t == t]
-            within[t] = None if f.all() or not f.any() else auroc(risk[tasks_t == t], f).auroc
+            within[t] = (
+                None if f.all() or not f.any() else auroc(risk[tasks_t == t], f, n_boot=0).auroc
+            )
         defined = [v for v in within.values() if v is not None]
         out.append({
             "name": name,
@@ -374,7 +376,7 @@ def first_keyframe_report(
             "task_prior": with_prior,
             "C": c_best,
             "cv_log_loss": loss,
-            "auroc": auroc(risk, failed_t).auroc,
+            "auroc": auroc(risk, failed_t, n_boot=0).auroc,  # the value: no interval
             "auroc_within_task": {
                 "mean": float(np.mean(defined)) if defined else None,
                 "per_task": within,
@@ -407,13 +409,13 @@ def _signal_rows(calib, test, sets) -> list[dict[str, Any]]:
         v_t, f_t, t_t = scores(test, col)
         if not (defined(f_c) and defined(f_t)):
             continue
-        sign = 1.0 if auroc(v_c, f_c).auroc >= 0.5 else -1.0
-        within = [auroc(sign * v_t[t_t == t], f_t[t_t == t]).auroc
+        sign = 1.0 if auroc(v_c, f_c, n_boot=0).auroc >= 0.5 else -1.0
+        within = [auroc(sign * v_t[t_t == t], f_t[t_t == t], n_boot=0).auroc
                   for t in sorted(set(t_t)) if defined(f_t[t_t == t])]  # fmt: skip
         out.append({
             "signal": col,
             "larger_means_failure": sign > 0,
-            "auroc": auroc(sign * v_t, f_t).auroc,
+            "auroc": auroc(sign * v_t, f_t, n_boot=0).auroc,
             "auroc_within_task_mean": float(np.mean(within)) if within else None,
             "test_rows": int(v_t.size),
         })  # fmt: skip
