@@ -103,6 +103,8 @@ def main() -> None:
     p.add_argument("--chosen", default="checkpoints/overconfident",
                    help="the shipped over-confident policy's folder: its snapshot's per-head "
                    "temperatures are read from <chosen>/calibration/per_head")  # fmt: skip
+    p.add_argument("--shared-only", action="store_true",
+                   help="no new per-head calibrations (those already there are read)")  # fmt: skip
     p.add_argument("--out", default="outputs/ten_task/regimes")
     p.add_argument("--results", default="docs/results/regimes.json")
     a = p.parse_args()
@@ -115,7 +117,8 @@ def main() -> None:
     for run, name, steps, ckpt in todo:
         shared = _calibrated(name, ckpt, False, ROOT / a.out)
         sha = _sha256(ROOT / ckpt)
-        if run != "fine-tune":
+        done = (ROOT / a.out / name / "per_head" / "calibration.json").is_file()
+        if run != "fine-tune" and (done or not a.shared_only):
             heads = _calibrated(name, ckpt, True, ROOT / a.out)
         elif sha == chosen_sha:  # per head for the chosen snapshot only (12 min a calibration)
             heads = ROOT / a.chosen / "calibration" / "per_head"
