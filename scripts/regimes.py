@@ -138,8 +138,14 @@ def main() -> None:
     doc.update({"study_tasks": STUDY_TASKS, "policies": policies, "machine": machine_summary()})
     results.write_text(json.dumps(doc, indent=1) + "\n")
     results.with_suffix(".md").write_text(_table(policies) + "\n")
-    fig = temperature_figure(policies, results.parent / "temperature_vs_training.png",
-                             tasks=STUDY_TASKS)  # fmt: skip
+    # the fine-tune's series starts at the policy it was fine-tuned from
+    start = [dict(p, run="fine-tune") for p in policies
+             if p["run"] != "fine-tune" and p["training_steps"] == a.finetune_from]  # fmt: skip
+    drawn = policies + (start if len(policies) > len(BASE) else [])
+    fig = temperature_figure(drawn, results.parent / "temperature_vs_training.png",
+                             tasks=STUDY_TASKS, title="Fitted temperature against training "
+                             "(T > 1: over-confident)\ndashed: the fine-tune on 10 demos per "
+                             "task without augmentation")  # fmt: skip
     print(f"-> {results}, {fig}")
 
 
