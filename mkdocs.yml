@@ -16,6 +16,7 @@ nav:
       - Under distractors: studies/distractors.md
       - Tuned per task: studies/tuned.md
       - Six-task study: studies/six-task.md
+      - Temperatures per policy: results/regimes.md
       - Where and when they ran: studies/provenance.md
   - Study plan: study-plan.md
   - Failure prediction: uncertainty.md

@@ -69,6 +69,13 @@ def _calibrated(name: str, checkpoint: str, per_head: bool, out_root: Path) -> P
 
 def _table(policies: list[dict]) -> str:
     lines = [
+        "# Temperatures per policy and task",
+        "",
+        "Written by `python scripts/regimes.py` from each policy's `uatorchrl calibrate` runs on "
+        "the 25 calib demos per task (shared T; per head where that calibration ran). NLL of the "
+        "joint action in nats; ECE of the translation head, 15 bins; intervals: 95 % episode "
+        "bootstrap (2,000 resamples). Summary and figure: [the results page](../results.md).",
+        "",
         "| policy | steps | task | T shared | T per head (tr / rot / grip / coll) | joint NLL "
         "before [95% CI] | after [95% CI] | translation ECE before [95% CI] | after [95% CI] |",
         "|---|---:|---|---:|---|---|---|---|---|",
