@@ -19,13 +19,13 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import re
 from pathlib import Path
 
 from uatorchrl.calibration.calibrate import calibrate
 from uatorchrl.config import CalibrateConfig, load_config
+from uatorchrl.evaluation.store import sha256_file
 from uatorchrl.machine import machine_summary
 from uatorchrl.studies.regimes import calibration_summary, temperature_figure
 
@@ -37,10 +37,6 @@ BASE = [  # the ten-task run's snapshots (batch 8, augmentation on)
     ("ten_task_step3000", 3000, "checkpoints/ten_task/policy_step3000.pt"),
     ("ten_task", 6000, "checkpoints/ten_task/policy.pt"),
 ]
-
-
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def _finetune(folder: Path, start: int) -> list[tuple[str, int, str]]:
@@ -119,11 +115,11 @@ def main() -> None:
     for folder in a.finetune:
         todo += [("fine-tune", *f) for f in _finetune(ROOT / folder, a.finetune_from)]
     chosen = ROOT / a.chosen / "policy.pt"
-    chosen_sha = _sha256(chosen) if chosen.is_file() else None
+    chosen_sha = sha256_file(chosen) if chosen.is_file() else None
     policies = []
     for run, name, steps, ckpt in todo:
         shared = _calibrated(name, ckpt, False, ROOT / a.out)
-        sha = _sha256(ROOT / ckpt)
+        sha = sha256_file(ROOT / ckpt)
         done = (ROOT / a.out / name / "per_head" / "calibration.json").is_file()
         if run != "fine-tune" and (done or not a.shared_only):
             heads = _calibrated(name, ckpt, True, ROOT / a.out)

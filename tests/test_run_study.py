@@ -72,6 +72,14 @@ def study(tmp_path):
     return run, commands, paths
 
 
+def _write_screen(out: Path) -> None:
+    """The screen's results: greedy's successes of 30 per task (PullCubeTool-v1: none)."""
+    screened = {"PickCube-v1": 20, "PushCube-v1": 3, "PullCubeTool-v1": 0}
+    _write(out / "screen" / "results.json",
+           {"per_task": {t: {"greedy": {"episodes": 30, "success": s / 30}}
+                         for t, s in screened.items()}})  # fmt: skip
+
+
 def _args(cmd: list[str]) -> dict[str, str]:
     return dict(a.split("=", 1) for a in cmd[1:] if "=" in a)
 
@@ -246,10 +254,7 @@ def test_every_stage_is_a_valid_command_wired_to_the_files_before_it(study):
 def test_the_third_study_s_stages_tune_freeze_and_run_on_the_registered_seeds(study):
     run, commands, p = study
     cal, out = p["CAL"], p["OUT"]
-    screened = {"PickCube-v1": 20, "PushCube-v1": 3, "PullCubeTool-v1": 0}
-    _write(out / "screen" / "results.json",
-           {"per_task": {t: {"greedy": {"episodes": 30, "success": s / 30}}
-                         for t, s in screened.items()}})  # fmt: skip
+    _write_screen(out)  # PullCubeTool at 0 of 30: dropped
     res = run("tune")
     assert res.returncode == 0, res.stderr
     (tune,) = commands()
@@ -337,10 +342,7 @@ def test_the_fourth_study_s_stages_choose_the_registered_snapshot_and_seeds(stud
         cal[0] == "calibrate" and a["per_head"] == "true" and a["checkpoint"] == f"{oc}/policy.pt"
     )
     # the selector on calib seeds 1,000,600+, then the test seeds 2,000,400-499
-    screened = {"PickCube-v1": 20, "PushCube-v1": 3, "PullCubeTool-v1": 0}
-    _write(out / "screen" / "results.json",
-           {"per_task": {t: {"greedy": {"episodes": 30, "success": s / 30}}
-                         for t, s in screened.items()}})  # fmt: skip
+    _write_screen(out)  # PullCubeTool at 0 of 30: dropped
     res = run("oc_select")
     assert res.returncode == 0, res.stderr
     sweep, online = commands()
