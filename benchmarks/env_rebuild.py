@@ -1,9 +1,11 @@
 """An env built after the last one was closed: its cost with and without the held renderer.
 
 ``ManiSkillKeyframeEnv`` holds one SAPIEN render system per render device for the life of the
-process (``uatorchrl.envs.keyframe_env._keep_renderer``): SAPIEN keeps its compiled render
-pipelines only while a render system on their device lives, so without it every env built after
-the last was closed compiles them again. Two fresh processes, side by side: each builds, resets
+process (``uatorchrl.envs.keyframe_env._keep_renderer``): SAPIEN computes its BRDF lookup table
+once per render context, which lives only while a render system on its device does, so without
+it every env built after the last was closed computed the table again. Since scenes without an
+environment map get a stand-in table (``_skip_brdf_lut``, ``benchmarks/brdf_table.py``) the two
+columns should agree on these tasks. Two fresh processes, side by side: each builds, resets
 (seeded) and closes envs in a row (PickCube-v1, StackCube-v1, PickCube-v1), one with the held
 renderer, one with ``_keep_renderer`` replaced by a no-op. Prints the CPU-seconds of each env
 (build + reset + close), the ratio of the later envs' costs, and whether the seeded reset

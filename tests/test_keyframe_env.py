@@ -83,6 +83,48 @@ def test_seeded_reset_reproduces_the_episode(env):
     )
 
 
+def test_pictures_without_sapien_s_brdf_table_are_sapien_s(env, monkeypatch):
+    # The stand-in table is read only against a black environment map: the pictures must be
+    # the ones SAPIEN's own table gives (computed here at the first camera that lacks one).
+    from uatorchrl.envs import keyframe_env as ke
+
+    monkeypatch.setattr(ke, "_STANDIN_BRDF_LUT", False)
+    sapiens = ManiSkillKeyframeEnv("PickCube-v1", seed=0)
+    try:
+        for seed in (3, 11):
+            mine, theirs = _reset(env, seed), _reset(sapiens, seed)
+            for key in ("rgb", "xyz", "valid"):
+                assert torch.equal(
+                    mine["observation", "point_cloud", key],
+                    theirs["observation", "point_cloud", key],
+                )
+            assert mine["observation", "point_cloud", "rgb"].float().std() > 0.05
+    finally:
+        sapiens.close()
+
+
+def test_a_scene_with_an_environment_map_keeps_sapien_s_brdf_table(env, tmp_path):
+    import imageio.v3 as iio
+    import numpy as np
+    import sapien
+
+    from uatorchrl.envs.keyframe_env import _environment_is_black
+
+    task = env.unwrapped
+    assert _environment_is_black(task)
+    faces = []
+    for i in range(6):
+        faces.append(str(tmp_path / f"face{i}.png"))
+        iio.imwrite(faces[-1], np.full((4, 4, 3), 200, np.uint8))
+    render_system = task.scene.sub_scenes[0].render_system
+    render_system.set_cubemap(sapien.render.RenderCubemap(*faces))
+    try:
+        assert not _environment_is_black(task)
+    finally:
+        render_system.set_cubemap(None)
+    assert _environment_is_black(task)
+
+
 def test_set_seed_draws_reproducible_episode_seeds(env):
     env.set_seed(7)
     s1 = [int(env.reset()["episode_seed"]) for _ in range(2)]

@@ -257,17 +257,21 @@ def test_the_user_guide_s_cluster_recipe_with_token_authentication(tmp_path):
             env=token_env, cwd=root, capture_output=True, text=True, timeout=600,
         )  # fmt: skip
         assert res.returncode == 0, res.stderr[-3000:]
+        # Ray asks the refusing head 20 times, a second apart (RAY_NUM_REDIS_GET_RETRIES):
+        # 2 tries give the same error 17 s sooner
         refused = subprocess.run(
             [uat, "evaluate", *args, *remote, f"out={tmp_path / 'refused'}"],
-            env=env, cwd=root, capture_output=True, text=True, timeout=300,
+            env={**env, "RAY_NUM_REDIS_GET_RETRIES": "2"}, cwd=root, capture_output=True,
+            text=True, timeout=300,
         )  # fmt: skip
         err = refused.stderr.strip().splitlines()
         assert refused.returncode == 2 and "export RAY_AUTH_MODE=token" in err[-1], err[-3:]
-    finally:  # the head, by the process ids it started (not every Ray process of the machine)
+    finally:  # the head's processes: each names its temp dir (gcs, raylet, agents, workers);
+        # not "ray" in a command line: a forkserver's carries sys.path, with Ray's own folder
         for p in psutil.process_iter():
             if p.pid not in before:
                 try:
-                    if "ray" in " ".join(p.cmdline()):
+                    if ray_tmp in " ".join(p.cmdline()):
                         p.kill()
                 except psutil.Error:
                     pass

@@ -94,6 +94,7 @@ def test_no_process_of_the_run_outlives_a_sigkilled_parent():
     proc = subprocess.Popen(
         [sys.executable, "-c", SCRIPT], cwd=ROOT, stdout=subprocess.PIPE, text=True
     )
+    kids = []
     try:
         assert proc.stdout.readline().strip() == "started"
         # running: an episode has ended, the manager, the resource tracker and two collector
@@ -111,6 +112,10 @@ def test_no_process_of_the_run_outlives_a_sigkilled_parent():
             f"{len(alive)} process(es) outlived the parent by {waited:.0f} s: "
             f"{[a.cmdline()[:4] for a in alive]}"
         )
-    finally:
-        for k in psutil.Process().children(recursive=True):
-            k.kill()
+    finally:  # the script's processes only, not those of other tests in this process
+        proc.kill()
+        for k in kids:
+            try:
+                k.kill()
+            except psutil.Error:
+                pass

@@ -146,13 +146,14 @@ _RENDERERS: dict[str, Any] = {}
 def _keep_renderer(device: Any) -> None:
     """Hold a render system on ``device`` for the rest of the process.
 
-    SAPIEN keeps its compiled render pipelines only while a render system on their device
-    lives: without one, every env built after the last was closed compiles them again. With
-    the CPU renderer (Mesa lavapipe) that is most of an env's cost: measured on a 2-core
-    x86-64 VM, PickCube-v1 built, reset and closed three times in a row took 13.1, 11.3 and
-    11.7 CPU-seconds, and 14.3, 1.4 and 1.4 with one render system held. One process builds
-    envs in a row wherever it evaluates ``(task, strategy)`` blocks with one worker
-    (``run_episodes`` builds the collector's env per call) or records demos task by task.
+    SAPIEN computes its BRDF lookup table once per render context, and the context lives only
+    while a render system on its device does: without one, every env built after the last was
+    closed computed the table again. With the CPU renderer (Mesa lavapipe) that was most of an
+    env's cost: measured on a 2-core x86-64 VM, PickCube-v1 built, reset and closed three times
+    in a row took 13.1, 11.3 and 11.7 CPU-seconds, and 14.3, 1.4 and 1.4 with one render system
+    held. Since :func:`_skip_brdf_lut` spares scenes without an environment map the table, the
+    held system matters only for scenes with one (``benchmarks/env_rebuild.py``: 3.6, 2.3, 1.4
+    held against 3.7, 2.1, 1.2 not held, the same pictures).
     """
     if device is None:
         return
@@ -161,6 +162,47 @@ def _keep_renderer(device: Any) -> None:
         import sapien  # noqa: PLC0415
 
         _RENDERERS[key] = sapien.render.RenderSystem(device)
+
+
+_STANDIN_BRDF_LUT = True
+"""Give cameras of scenes without an environment map a 1x1 BRDF table (see :func:`_skip_brdf_lut`)."""
+_BRDF_LUTS: dict[str, Any] = {}
+
+
+def _environment_is_black(task_env) -> bool:
+    """Whether no sub-scene of ``task_env`` has an environment map (SAPIEN's default: black)."""
+    return all(sub.render_system.get_cubemap() is None for sub in task_env.scene.sub_scenes)
+
+
+def _skip_brdf_lut(task_env) -> None:
+    """Spare each process SAPIEN's BRDF lookup table where no pixel can read it.
+
+    SAPIEN's camera shaders read a BRDF table only to weight the environment map's specular
+    light (``minimal/gbuffer.frag``: ``envColor * (F * lut.x + lut.y)``); SAPIEN computes the
+    table (512 x 512 texels, 1,024 samples each) on the render device at a process's first
+    picture unless the camera supplies its own ``"BRDFLUT"`` texture. On the CPU renderer
+    (Mesa lavapipe) that is most of a worker's start-up: on a 2-core x86-64 VM PushCube-v1's
+    keyframe env took 10.7 CPU-seconds to build with SAPIEN's table and 1.3 with a supplied one.
+    Without an environment map the map is black, every product with the table is zero and the
+    pictures are bit-identical whatever the table holds (checked with a random one, values
+    0-5, and against SAPIEN's own in ``tests/test_keyframe_env.py``), so those cameras get a
+    1 x 1 table of zeros. A scene with an environment map keeps SAPIEN's table.
+    """
+    if not (_STANDIN_BRDF_LUT and _environment_is_black(task_env)):
+        return
+    import numpy as np  # noqa: PLC0415
+    import sapien  # noqa: PLC0415
+
+    # one texture per render device: it lives on the device it was first uploaded to
+    key = str(task_env.scene.sub_scenes[0].render_system.device)
+    if key not in _BRDF_LUTS:
+        _BRDF_LUTS[key] = sapien.render.RenderTexture(
+            np.zeros((1, 1, 2), np.float32), 2, "R32G32Sfloat"
+        )
+    for sensor in (*task_env._sensors.values(), *task_env._human_render_cameras.values()):
+        camera = getattr(sensor, "camera", None)
+        for component in getattr(camera, "_render_cameras", ()):
+            component.set_texture("BRDFLUT", _BRDF_LUTS[key])
 
 
 def _keyframe_task_class(
@@ -205,6 +247,7 @@ def _keyframe_task_class(
             self._sensors.pop(uid, None)
             self._sensor_configs.pop(uid, None)
         self.scene.sensors = self._sensors
+        _skip_brdf_lut(self)
 
     def load_scene(self, options):
         base._load_scene(self, options)
