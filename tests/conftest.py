@@ -8,10 +8,17 @@ one through a fixture are marked here, from :data:`SIM_FIXTURES`.
 
 from __future__ import annotations
 
+import os
 from collections import Counter
 
-import pytest
-import torch
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # `make test` runs two pytest processes on the two cores: one torch thread each (and in the
+    # command-line processes they start), not two each on two cores. Measured on the 2-core VM,
+    # four sim-and-policy files under -n 2: 70-71 s against 83-86 s with torch's default.
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
 
 SIM_FIXTURES = frozenset(
     {
@@ -27,6 +34,11 @@ SIM_FIXTURES = frozenset(
     }
 )
 """Fixture names that stand for a ManiSkill simulation (the tests that use them are ``sim``)."""
+
+
+def pytest_configure(config):
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        torch.set_num_threads(1)
 
 
 def pytest_collection_modifyitems(config, items):
