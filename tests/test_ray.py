@@ -266,8 +266,10 @@ def test_the_user_guide_s_cluster_recipe_with_token_authentication(tmp_path):
         )  # fmt: skip
         err = refused.stderr.strip().splitlines()
         assert refused.returncode == 2 and "export RAY_AUTH_MODE=token" in err[-1], err[-3:]
-    finally:  # the head's processes: each names its temp dir (gcs, raylet, agents, workers);
-        # not "ray" in a command line: a forkserver's carries sys.path, with Ray's own folder
+    finally:  # the head's processes, each naming its temp dir (gcs, raylet, agents; its
+        # workers end with their raylet), not every new process with "ray" in its command
+        # line: that also hits the other test process's Ray workers and any process whose
+        # arguments carry a path through Ray's package
         for p in psutil.process_iter():
             if p.pid not in before:
                 try:
