@@ -6,8 +6,11 @@ Each policy is calibrated on the calib demos (``uatorchrl calibrate``, shared T,
 plots) into ``outputs/ten_task/regimes/<name>/shared`` (tracked), the ten-task snapshots also with
 ``per_head=true`` (``.../per_head``); of the fine-tuning snapshots only the chosen one
 (``--chosen``) has per-head temperatures, from its shipped calibration. A folder that already
-holds its ``calibration.json`` is read, not refitted (an interrupted run resumes). Writes ``docs/results/regimes.json`` (key ``policies``; other keys, e.g. a study's
-``comparisons``, are kept), ``docs/results/regimes.md`` and
+holds its ``calibration.json`` is read, not refitted (an interrupted run resumes).
+
+Writes ``docs/results/regimes.json`` (key ``policies``, each with the registered studies run
+on it, matched by file hash: checkpoint_sha256, seeds, tasks and comparisons as in the study's
+report; other keys are kept), ``docs/results/regimes.md`` and
 ``docs/results/temperature_vs_training.png``.
 
 Usage::
@@ -27,11 +30,15 @@ from uatorchrl.calibration.calibrate import calibrate
 from uatorchrl.config import CalibrateConfig, load_config
 from uatorchrl.evaluation.store import sha256_file
 from uatorchrl.machine import machine_summary
-from uatorchrl.studies.regimes import calibration_summary, temperature_figure
+from uatorchrl.studies.regimes import calibration_summary, studies_of, temperature_figure
 
 ROOT = Path(__file__).resolve().parents[1]
 STUDY_TASKS = ["PickCube-v1", "PushCube-v1", "PullCube-v1", "StackCube-v1", "LiftPegUpright-v1",
                "PlaceSphere-v1", "PullCubeTool-v1", "StackPyramid-v1"]  # fmt: skip
+STUDIES = [  # the registered studies' reports; each joins the policy it ran (by file hash)
+    "docs/results/study.json", "docs/results/distractors/study.json",
+    "docs/results/tuned_study.json", "docs/results/overconfident_study.json",
+]  # fmt: skip
 BASE = [  # the ten-task run's snapshots (batch 8, augmentation on)
     ("ten_task_step1500", 1500, "checkpoints/ten_task/policy_step1500.pt"),
     ("ten_task_step3000", 3000, "checkpoints/ten_task/policy_step3000.pt"),
@@ -108,6 +115,8 @@ def main() -> None:
                    "temperatures are read from <chosen>/calibration/per_head")  # fmt: skip
     p.add_argument("--shared-only", action="store_true",
                    help="no new per-head calibrations (those already there are read)")  # fmt: skip
+    p.add_argument("--studies", nargs="*", default=STUDIES,
+                   help="study reports (`uatorchrl study`) to attach to the policy they ran")  # fmt: skip
     p.add_argument("--out", default="outputs/ten_task/regimes")
     p.add_argument("--results", default="docs/results/regimes.json")
     a = p.parse_args()
@@ -132,7 +141,11 @@ def main() -> None:
         policies.append({
             "name": name, "run": run, "training_steps": steps, "checkpoint": ckpt,
             "checkpoint_sha256": sha, "calibration": summary,
+            "studies": studies_of(sha, [ROOT / r for r in a.studies]),
         })  # fmt: skip
+        # the report's path as given (relative to the project), not this machine's
+        policies[-1]["studies"] = {str(Path(k).relative_to(ROOT)): v
+                                   for k, v in policies[-1]["studies"].items()}  # fmt: skip
         c = summary["tasks_above"]
         print(f"{name}: median T {summary['median_temperature']:.3f}, T > {c['threshold']} on "
               f"{c['count']} of {c['of']} study tasks")  # fmt: skip

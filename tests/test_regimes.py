@@ -5,13 +5,14 @@ table writer)."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
 import pytest
 
 from uatorchrl.errors import ConfigError
-from uatorchrl.studies.regimes import calibration_summary, temperature_figure
+from uatorchrl.studies.regimes import calibration_summary, studies_of, temperature_figure
 
 ROOT = Path(__file__).resolve().parents[1]
 HEADS = ("translation", "rotation", "gripper", "collision")
@@ -90,3 +91,21 @@ def test_temperature_figure(tmp_path: Path) -> None:
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
     with pytest.raises(ValueError, match="no policies"):
         temperature_figure([], tmp_path / "x.png")
+
+
+def test_studies_are_matched_to_the_policy_by_its_file_s_hash(tmp_path: Path) -> None:
+    # the shipped ten-task policy ran the first study: hashed here with hashlib, not the store
+    sha = hashlib.sha256((ROOT / "checkpoints/ten_task/policy.pt").read_bytes()).hexdigest()
+    first = ROOT / "docs/results/study.json"
+    found = studies_of(sha, [first, tmp_path / "not_run_yet.json"])
+    assert list(found) == [str(first)]
+    entry = found[str(first)]
+    assert set(entry) == {"checkpoint_sha256", "seeds", "tasks", "comparisons"}
+    assert entry["comparisons"] == json.loads(first.read_text())["comparisons"]
+    assert studies_of("0" * 64, [first]) == {}  # another policy's file ran no study
+    (tmp_path / "bad.json").write_text("{not json")
+    with pytest.raises(ConfigError, match="not a study report.*rerun"):
+        studies_of(sha, [tmp_path / "bad.json"])
+    (tmp_path / "other.json").write_text(json.dumps({"checkpoint_sha256": sha}))
+    with pytest.raises(ConfigError, match="no seeds, tasks, comparisons"):
+        studies_of(sha, [tmp_path / "other.json"])

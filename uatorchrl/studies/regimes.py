@@ -26,7 +26,7 @@ import numpy as np
 
 from uatorchrl.errors import ConfigError
 
-__all__ = ["OVERCONFIDENT_T", "calibration_summary", "temperature_figure"]
+__all__ = ["OVERCONFIDENT_T", "calibration_summary", "studies_of", "temperature_figure"]
 
 OVERCONFIDENT_T = 1.5
 """The shared T above which a task counts as clearly over-confident (the fourth study's rule:
@@ -131,6 +131,55 @@ def calibration_summary(
             "of": len(temps),
         },
     }
+
+
+_STUDY_KEYS = ("checkpoint_sha256", "seeds", "tasks", "comparisons")
+
+
+def studies_of(sha256: str, reports: Sequence[str | Path]) -> dict[str, dict[str, Any]]:
+    """The registered studies run on one policy: of ``uatorchrl study`` reports, those whose
+    ``checkpoint_sha256`` is the policy's, each cut to its checkpoint, seeds, per-task counts
+    and comparisons (``{a, b, pairs, diff_points, ci95, p_mcnemar, p_holm, ...}``).
+
+    A policy is matched by its file's hash, not its name, so a copy shipped under another path
+    (``checkpoints/overconfident/policy.pt`` is the fine-tune's ``policy_step600.pt``) still
+    finds its studies, and a retrained file with the same name does not.
+
+    Args:
+        sha256: the policy file's SHA-256 (:func:`uatorchrl.evaluation.store.sha256_file`).
+        reports: study report files; missing ones are skipped (a study not yet run).
+
+    Returns:
+        ``{report path: {checkpoint_sha256, seeds, tasks, comparisons}}``, in the order given.
+
+    Examples:
+        >>> import json, tempfile
+        >>> from pathlib import Path
+        >>> f = Path(tempfile.mkdtemp()) / "study.json"
+        >>> _ = f.write_text(json.dumps({"checkpoint_sha256": "ab", "seeds": {}, "tasks": {},
+        ...                              "comparisons": [], "bootstrap": {}}))
+        >>> sorted(studies_of("ab", [f])[str(f)])
+        ['checkpoint_sha256', 'comparisons', 'seeds', 'tasks']
+        >>> studies_of("cd", [f])
+        {}
+    """
+    out: dict[str, dict[str, Any]] = {}
+    for report in reports:
+        path = Path(report)
+        if not path.is_file():
+            continue
+        try:
+            doc = json.loads(path.read_text())
+        except json.JSONDecodeError as e:
+            raise ConfigError(f"{path} is not a study report (not JSON: {e}); rerun its "
+                              "`uatorchrl study` step") from None  # fmt: skip
+        missing = [k for k in _STUDY_KEYS if k not in doc]
+        if missing:
+            raise ConfigError(f"{path} is not a study report (no {', '.join(missing)}); rerun "
+                              "its `uatorchrl study` step")  # fmt: skip
+        if doc["checkpoint_sha256"] == sha256:
+            out[str(report)] = {k: doc[k] for k in _STUDY_KEYS}
+    return out
 
 
 def temperature_figure(
