@@ -6,14 +6,19 @@ configuration, the median latency of one keyframe decision at batch 1 split into
 actor forward and uncertainty-aware selection (exact, tau 5), and the training throughput of
 one Adam step on the summed cross-entropy of the four heads at batch 8 (fp32 and bf16 autocast).
 
-Variants are ``decoder/layout`` pairs: the layout of the Conv3d weights, ``channels_last`` (the
-actor's default) or ``contiguous`` (the layout before it: the old path), so the speed-up of the
-change is measured side by side in one run, the training steps interleaved.
+Variants are ``decoder/layout[/feats]``: the layout of the Conv3d weights, ``channels_last`` (the
+actor's default) or ``contiguous`` (the layout before it: the old path), and optionally the
+layout the V^3 input features are kept in, ``channels_last`` (the default since 2026-12-24) or
+``contiguous`` (before: each conv that read them reordered them itself), so the speed-up of a
+change is measured side by side in one run, the training steps interleaved. ``--feats-layouts``
+compares the two feature layouts in float32 and checks that their logits and gradients are
+bit-identical.
 
 Usage::
 
     python benchmarks/actor.py          # cpu config: conv contiguous (old) vs conv channels-last vs linear
     python benchmarks/actor.py --variants conv/contiguous conv/channels_last --threads 1 --json out.json
+    python benchmarks/actor.py --feats-layouts --threads 1
 """
 
 from __future__ import annotations
@@ -75,11 +80,14 @@ LAYOUTS = {"channels_last": torch.channels_last_3d, "contiguous": torch.contiguo
 contiguous is the layout before that change (the old path)."""
 
 
-def make_variant(config: str, decoder: str, layout: str, batch_size: int) -> dict:
-    """An actor of one decoder and weight layout, its optimiser and a fixed training batch."""
+def make_variant(
+    config: str, decoder: str, layout: str, batch_size: int, feats: str = "channels_last"
+) -> dict:
+    """An actor of one decoder, weight and feature layout, its optimiser and a fixed batch."""
     cfg = VoxelActorConfig.named(config, decoder=decoder)
     torch.manual_seed(0)
     actor = VoxelActor.from_config(cfg).to(memory_format=LAYOUTS[layout])
+    actor._feats_format = LAYOUTS[feats]
     voxelizer = Voxelizer(voxels=cfg.voxels)
     batch = voxelizer(observation(batch_size, seed=1))
     labels = {
@@ -90,7 +98,7 @@ def make_variant(config: str, decoder: str, layout: str, batch_size: int) -> dic
     }
     opt = torch.optim.Adam(actor.parameters(), lr=1e-4)
     return {
-        "name": f"{decoder}/{layout}",
+        "name": f"{decoder}/{layout}" + ("" if feats == "channels_last" else f"/{feats}"),
         "cfg": cfg,
         "actor": actor,
         "voxelizer": voxelizer,
@@ -133,20 +141,39 @@ def decision(v: dict, repeats: int) -> dict:
     }
 
 
-def bench(variants: list[dict], batch_size: int, repeats: int) -> list[dict]:
+def same_function(a: dict, b: dict) -> bool:
+    """Whether two variants built from the same seed give bit-identical logits and gradients on
+    their training batch (before any optimiser step)."""
+    out = []
+    for v in (a, b):
+        actor = v["actor"]
+        actor.train()
+        actor.zero_grad()
+        loss, _ = bc_loss(td := actor(v["batch"].clone()), v["labels"])
+        loss.backward()
+        grads = [p.grad.clone() for p in actor.parameters()]
+        out.append(([td[k].detach().clone() for k in actor.out_keys], grads))
+        actor.zero_grad()
+    return all(torch.equal(x, y) for x, y in zip(out[0][0] + out[0][1], out[1][0] + out[1][1]))
+
+
+def bench(
+    variants: list[dict], batch_size: int, repeats: int, bf16s: tuple[bool, ...] = (True, False)
+) -> list[dict]:
     """Decision latency and training throughput of every variant; the training steps of the
     variants are interleaved round by round, so background load hits them alike."""
-    steps = {(v["name"], bf16): [] for v in variants for bf16 in (False, True)}
+    steps = {(v["name"], bf16): [] for v in variants for bf16 in bf16s}
     for v in variants:  # warm-up (oneDNN primitive creation)
-        train_step(v, True)
+        train_step(v, bf16s[0])
     for _ in range(max(2, repeats // 2)):
         for v in variants:
-            for bf16 in (True, False):
+            for bf16 in bf16s:
                 steps[v["name"], bf16].append(train_step(v, bf16))
     results = []
+    nan = float("nan")
     for v in variants:
         t_step = statistics.median(steps[v["name"], False])
-        t_bf16 = statistics.median(steps[v["name"], True])
+        t_bf16 = statistics.median(steps[v["name"], True]) if True in bf16s else nan
         results.append(
             {
                 "variant": v["name"],
@@ -176,14 +203,27 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=8)
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--json", default=None)
+    ap.add_argument(
+        "--feats-layouts",
+        action="store_true",
+        help="conv/channels_last with contiguous V^3 features (before) against channels-last "
+        "ones (now), float32 only, and whether both compute the same logits and gradients",
+    )
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     print(machine_line())
+    if args.feats_layouts:
+        args.variants = ["conv/channels_last/contiguous", "conv/channels_last"]
     variants = [
-        make_variant(args.config, *name.split("/"), batch_size=args.batch) for name in args.variants
-    ]
-    results = bench(variants, args.batch, args.repeats)
+        make_variant(args.config, *name.split("/")[:2], batch_size=args.batch,
+                     feats=(name.split("/") + ["channels_last"])[2])
+        for name in args.variants
+    ]  # fmt: skip
+    if args.feats_layouts:
+        print(f"same logits and gradients, bit for bit: {same_function(*variants)}")
+    bf16s = (False,) if args.feats_layouts else (True, False)
+    results = bench(variants, args.batch, args.repeats, bf16s)
     for res in results:
         print(f"config {args.config}, {res['variant']}: {res['parameters']:,} parameters")
         print(
@@ -191,18 +231,25 @@ def main() -> None:
             f"{res['forward_ms']:.1f} ms + select {res['select_ms']:.1f} ms = "
             f"{res['decision_ms']:.1f} ms (target <= 150 ms)"
         )
-        print(
-            f"  training (batch {args.batch}): fp32 {res['train_step_s']:.2f} s/step; bf16 "
-            f"autocast {res['train_step_bf16_s']:.2f} s/step = "
+        bf16 = (
+            ""
+            if res["train_step_bf16_s"] != res["train_step_bf16_s"]  # not measured (NaN)
+            else f"; bf16 autocast {res['train_step_bf16_s']:.2f} s/step = "
             f"{res['train_steps_per_s_bf16']:.2f} steps/s = "
             f"{res['train_samples_per_s_bf16']:.1f} samples/s"
         )
+        print(f"  training (batch {args.batch}): fp32 {res['train_step_s']:.2f} s/step{bf16}")
     base = results[0]
     for res in results[1:]:
+        bf16 = (
+            ""
+            if res["train_step_bf16_s"] != res["train_step_bf16_s"]
+            else f"bf16 train step {base['train_step_bf16_s'] / res['train_step_bf16_s']:.2f}x "
+            "faster, "
+        )
         print(
-            f"{res['variant']} vs {base['variant']}: bf16 train step "
-            f"{base['train_step_bf16_s'] / res['train_step_bf16_s']:.2f}x faster, fp32 "
-            f"{base['train_step_s'] / res['train_step_s']:.2f}x, decision "
+            f"{res['variant']} vs {base['variant']}: {bf16}fp32 train step "
+            f"{base['train_step_s'] / res['train_step_s']:.2f}x faster, decision "
             f"{base['decision_ms'] / res['decision_ms']:.2f}x"
         )
     if args.json:

@@ -217,6 +217,9 @@ def test_channels_last_weights_compute_what_contiguous_weights_compute(decoder):
     plain = VoxelActor(cfg, encoder=WordEmbeddingEncoder(dim=16, max_tokens=8))
     plain.load_state_dict(fast.state_dict())
     plain.to(memory_format=torch.contiguous_format)
+    plain._feats_format = (
+        torch.contiguous_format
+    )  # and the V^3 features as the input conv made them
     assert all(m.weight.is_contiguous() for m in plain.modules() if isinstance(m, torch.nn.Conv3d))
     td = make_td(16, (2,))
     out_fast, out_plain = fast(td.clone()), plain(td.clone())
@@ -229,3 +232,27 @@ def test_channels_last_weights_compute_what_contiguous_weights_compute(decoder):
     grads = dict(plain.named_parameters())
     for name, p in fast.named_parameters():
         torch.testing.assert_close(p.grad, grads[name].grad, atol=1e-5, rtol=1e-3, msg=name)
+
+
+@pytest.mark.parametrize("decoder", ["conv", "linear"])
+def test_channels_last_features_are_a_layout_not_a_change_of_function(decoder):
+    # The V^3 features are reordered to channels-last once, after the input conv, instead of by
+    # each conv that reads them: the convs compute on the same reordered values either way, so
+    # logits and gradients are bit-identical to the features left as the input conv made them.
+    cfg = VoxelActorConfig(**{**TINY.__dict__, "decoder": decoder})
+    torch.manual_seed(0)
+    actors = [VoxelActor(cfg, encoder=WordEmbeddingEncoder(dim=16, max_tokens=8)) for _ in "ab"]
+    actors[1].load_state_dict(actors[0].state_dict())
+    actors[1]._feats_format = torch.contiguous_format
+    td = make_td(16, (3,))
+    outs, layouts = [], []
+    for actor in actors:  # the patchify conv reads the features: which layout it was given
+        actor.patchify.register_forward_hook(
+            lambda m, i, o: layouts.append(i[0].is_contiguous(memory_format=torch.channels_last_3d))
+        )
+        out = actor(td.clone())
+        sum(out["logits", h].float().square().mean() for h in HEADS).backward()
+        outs.append(([out["logits", h] for h in HEADS], [p.grad for p in actor.parameters()]))
+    assert layouts == [True, False]
+    for a, b in zip(outs[0][0] + outs[0][1], outs[1][0] + outs[1][1]):
+        assert torch.equal(a, b)

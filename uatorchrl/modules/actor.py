@@ -285,6 +285,12 @@ class VoxelActor(TensorDictModuleBase):
         # batch 8, bf16, 1 thread) a training step took 1.6x less time than with contiguous
         # weights. The activations follow the weights' layout.
         self.to(memory_format=torch.channels_last_3d)
+        # The V^3 features leave the 10-channel input conv (PyTorch's own kernel) contiguous;
+        # the patchify conv and the decoder's concat + 3x3x3 conv then each reorder them, and
+        # their gradients, to channels-last. Reordered once here instead: a float32 training
+        # step 1.13x faster ("cpu" config, batch 8, 1 thread, AMD EPYC AVX2 VM, 2026-12-24;
+        # `python benchmarks/actor.py --feats-layouts`), logits and gradients bit-identical.
+        self._feats_format = torch.channels_last_3d
 
     @classmethod
     def from_config(
@@ -370,6 +376,7 @@ class VoxelActor(TensorDictModuleBase):
         b, s, p, v = grid.shape[0], self.n_side, cfg.patch, cfg.voxels
         dtype = self.pos_embed.dtype
         feats = self.input_conv(grid.to(dtype))  # [b, C, V, V, V]
+        feats = feats.contiguous(memory_format=self._feats_format)
         x = self.patchify(feats).flatten(2).transpose(1, 2)  # [b, s^3, C]
         prop = self.proprio(proprio.to(dtype)).unsqueeze(1).expand(-1, x.shape[1], -1)
         x = torch.cat([x, prop], dim=-1) + self.pos_embed  # [b, N, 2C]
