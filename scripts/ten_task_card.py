@@ -5,7 +5,9 @@ falls back to the screen's 30 seeds, and says so) and of ``outputs/ten_task/scre
 rewrites the blocks between ``<!-- BEGIN TEN_TASK_SUMMARY ... -->`` / ``<!-- END ... -->`` (and
 ``TEN_TASK_SUCCESS``) of ``docs/model-card.md``. The shipped six-task model's per-task
 successes on seeds 2,000,000-049 are its model card's table (its own study, every task cut at 10
-keyframes).
+keyframes). ``OVERCONFIDENT_SUCCESS``: the over-confident fine-tune's greedy success per task,
+from the fourth study's greedy arm (``outputs/ten_task/overconfident/study``, test seeds
+2,000,400-499; a task whose arm is unfinished is listed as such).
 
 Usage::
 
@@ -26,6 +28,8 @@ from uatorchrl.evaluation.store import read_episodes
 
 STUDY = Path("outputs/ten_task/study/episodes.jsonl")
 SCREEN = Path("outputs/ten_task/screen/episodes.jsonl")
+OC_STUDY = Path("outputs/ten_task/overconfident/study/episodes.jsonl")
+OC_FIRST, OC_SEEDS = 2_000_400, 100  # the fourth study's test seeds
 CARD = Path("docs/model-card.md")
 SEEDS = 150
 # the shipped six-task model's study: test seeds 2,000,000-049, read from its own card section
@@ -203,7 +207,53 @@ successful episodes took 3-5 keyframes, so the cut costs it little).
 **Left out, and why**: no task of the eight is at 0 %; PlugCharger and PegInsertionSide are
 (0/30 each) and were dropped by the plan's rule before any uncertainty-aware episode. The
 issue allowed "at least eight tasks, saying why": the grid (next section)."""
-    return {"TEN_TASK_SUMMARY": summary, "TEN_TASK_SUCCESS": success}
+    return {"TEN_TASK_SUMMARY": summary, "TEN_TASK_SUCCESS": success,
+            "OVERCONFIDENT_SUCCESS": overconfident_block(g)}  # fmt: skip
+
+
+def overconfident_block(ten_task: dict[str, list[dict]]) -> str:
+    """The over-confident fine-tune's greedy success per task on the fourth study's seeds, beside
+    the ten-task model it was fine-tuned from on that model's own study seeds (other scenes:
+    context, not a paired comparison)."""
+    oc = _greedy(OC_STUDY) if OC_STUDY.parent.is_dir() else {}
+    lines = [
+        f"| task | greedy success, {OC_SEEDS} test seeds | Wilson 95 % | the ten-task model "
+        "(150 other test seeds) | mean keyframes | planning failures (keyframes) |",
+        "|---|---:|---|---:|---:|---:|",
+    ]
+    done = []
+    for t in CUTS:
+        rows = [r for r in oc.get(t, []) if OC_FIRST <= r["seed"] < OC_FIRST + OC_SEEDS]
+        base = f"{100 * _rate(ten_task[t]):.1f} %"
+        if len(rows) < OC_SEEDS:
+            lines.append(f"| {t} | (the study's greedy arm: {len(rows)} of {OC_SEEDS} so far) | "
+                         f"| {base} | | |")  # fmt: skip
+            continue
+        done.append(t)
+        k, n = sum(bool(r["success"]) for r in rows), len(rows)
+        lo, hi = wilson_interval(k, n)
+        lines.append(
+            f"| {t} | {k}/{n} = **{100 * k / n:.1f} %** | {100 * lo:.1f}-{100 * hi:.1f} % | {base} | "
+            f"{sum(r['keyframes'] for r in rows) / n:.1f} | "
+            f"{sum(r['planning_failures'] for r in rows)} |"
+        )
+    if done:
+        ps = [_rate([r for r in oc[t] if r["seed"] >= OC_FIRST]) for t in done]
+        se = 100 * math.sqrt(sum(p * (1 - p) / OC_SEEDS for p in ps)) / len(ps)
+        base = _mean(ten_task, done)
+        lines.append(
+            f"| **mean of the {len(done)} (equal weight)** | **{100 * sum(ps) / len(ps):.1f} % ± "
+            f"{se:.1f}** | | {base[0]:.1f} % ± {base[1]:.1f} | | |"
+        )
+    table = "\n".join(lines)
+    return f"""**Greedy success per task** (the fourth study's greedy arm, `bash scripts/run_study.sh
+oc_study`: test seeds 2,000,400-2,000,499, used by no other study, each task cut at twice its
+longest expert demo, 2 workers, the AMD EPYC 2-core VM of 2026-12-24). Wilson 95 % score
+intervals; the mean weighs tasks equally (± `sqrt(sum p(1-p)/n) / tasks`). The ten-task
+column is the model it was fine-tuned from, on its own study's seeds 2,000,000-2,000,149:
+other scenes, so it shows the rough effect of the fine-tune, not a paired difference.
+
+{table}"""
 
 
 def main() -> None:
