@@ -54,11 +54,15 @@
 #   oc_select        the selector: offline sweep, online check on calib seeds 1,000,600-619
 #   oc_study         greedy, ua-uncalibrated, ua-calibrated on test seeds 2,000,400-499
 #   oc_report        docs/results/overconfident_study.json
+# The fifth study (docs/study-plan.md, "a longer-trained model"):
+#   long_demos       the ten-task run's 80 train demos per task again, from its demo manifest
+#   long_train       the ten-task run extended from step 6,000 by a warm restart to LONG_STEPS
+#                    (default 12000) in LONG_RUN (default runs/ten_task_long), a snapshot at 9,000
 # The var_* stages from var_calib_demos on take VARIATION (default distractors); run them again
 # with VARIATION=$(cat outputs/ten_task/variations/second_variation) if var_choose names one.
 # Environment: CKPT, CAL, OUT, RESULTS (below), NICE (default 0), WORKERS (collector workers,
 # default 2); RUN, STEPS and SNAPSHOTS (the training run, its final step and its snapshots' steps);
-# BIN (the virtual environment's bin folder; tests/test_run_study.py points it at a stand-in).
+# DEMOS (the demo root long_train checks, default data/demos); BIN (the virtual environment's bin folder; tests/test_run_study.py points it at a stand-in).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-.venv/bin}
@@ -491,6 +495,39 @@ stage_oc_report() {
     temperatures="$(CAL="$OC/calibration" winner_temperatures)" out="$RESULTS/overconfident_study.json"
 }
 
+# The fifth study (docs/study-plan.md, "a longer-trained model").
+LONG_RUN=${LONG_RUN:-runs/ten_task_long}
+LONG_STEPS=${LONG_STEPS:-12000}
+
+stage_long_demos() {
+  # the seeds of the ten-task run's manifest (a seed it skipped is not tried again); the
+  # episodes already in data/demos are kept
+  run "$U" demos "tasks=[all]" split=train episodes=80 reference_manifest="$MANIFEST" progress=false
+}
+
+stage_long_train() {
+  # its training state is the ten-task run's final one (CKPT's folder: step 6,000, its logs);
+  # resume=true with more steps adds a second cosine cycle with the first's settings
+  local from
+  from=$(dirname "$CKPT")
+  # the run's own 80 train demos per task, not a subset (a later stage may have made fewer)
+  py "import json,sys
+m=json.load(open(sys.argv[1]))['tasks']; want=json.load(open(sys.argv[2]))['tasks']
+short={t: m.get(t, {}).get('splits', {}).get('train', {}).get('summary', {}).get('kept', 0)
+       for t in want}
+short={t: n for t, n in short.items() if n < 80}
+assert not short, f'train demos per task {short}, the run had 80: run long_demos first'" \
+    "${DEMOS:-data/demos}/manifest.json" "$MANIFEST"
+  if [ ! -f "$LONG_RUN/checkpoint.pt" ]; then
+    mkdir -p "$LONG_RUN"
+    cp "$from/checkpoint.pt" "$LONG_RUN/checkpoint.pt"
+    [ ! -d "$from/logs" ] || cp -r "$from/logs" "$LONG_RUN/logs"
+  fi
+  run "$U" train resume=true steps="$LONG_STEPS" lr=5e-4 lr_schedule=cosine warmup=200 \
+    augment=true bf16=false "snapshots=[$(py "print(9000 / int('$LONG_STEPS'))")]" val_every=250 \
+    checkpoint_every=50 threads=2 progress=false out="$LONG_RUN"
+}
+
 ALL=(policy calib_demos calibrate sweep online screen calib_rollouts failure_calib study released
   quality report test_demos failure)
 stages=("$@")
@@ -500,7 +537,7 @@ for s in "${stages[@]}"; do
     echo "unknown stage '$s'; stages: ${ALL[*]}; var_experts var_degradation var_choose" \
       "var_calib_demos var_calibrate var_sweep var_online var_study var_report;" \
       "tune tune_freeze tuned_study tuned_global tuned_report failure_cv;" \
-      "oc_train oc_calibrate oc_choose oc_select oc_study oc_report" >&2
+      "oc_train oc_calibrate oc_choose oc_select oc_study oc_report; long_demos long_train" >&2
     exit 2
   fi
 done

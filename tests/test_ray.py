@@ -171,7 +171,7 @@ def test_an_env_that_cannot_be_built_remotely_raises(cluster):
             TASK,
             SeedScriptedPolicy(),
             [STAY, DIE],
-            workers=2,
+            workers=1,  # one actor shows it (each costs a process start, ~8 CPU-s)
             backend="ray",
             env_kwargs={"no_such_arg": 1},  # raises inside the remote worker only
         )

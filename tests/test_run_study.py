@@ -363,3 +363,49 @@ def test_the_fourth_study_s_stages_choose_the_registered_snapshot_and_seeds(stud
     r = _args(rep)
     assert r["primary"] == "[ua-calibrated vs ua-uncalibrated]"
     assert r["secondary"] == "[ua-calibrated vs greedy]"
+
+
+def test_the_fifth_study_extends_the_ten_task_run_on_its_own_demos(study, tmp_path):
+    run, commands, p = study
+    res = run("long_demos")
+    assert res.returncode == 0, res.stderr
+    (demos_cmd,) = commands()
+    a = _args(demos_cmd)
+    assert demos_cmd[0] == "demos" and (a["split"], a["episodes"], a["tasks"]) == (
+        "train", "80", "[all]")  # fmt: skip
+    assert a["reference_manifest"] == "checkpoints/ten_task/demos_manifest.json"
+    # the training state is the ten-task run's final one, with its logs
+    p["CKPT"].parent.mkdir(parents=True)
+    (p["CKPT"].parent / "checkpoint.pt").write_bytes(b"step 6000")
+    (p["CKPT"].parent / "logs").mkdir()
+    (p["CKPT"].parent / "logs" / "scalars.csv").write_text("step,loss\n")
+    want = json.loads((ROOT / "checkpoints/ten_task/demos_manifest.json").read_text())["tasks"]
+    demos, long_run, log = tmp_path / "demos", tmp_path / "long", tmp_path / "long.jsonl"
+
+    def long_train(counts: dict[str, int]) -> subprocess.CompletedProcess:
+        _write(demos / "manifest.json",
+               {"tasks": {t: {"splits": {"train": {"summary": {"kept": n}}}}
+                          for t, n in counts.items()}})  # fmt: skip
+        log.unlink(missing_ok=True)
+        env = {**os.environ, **{k: str(v) for k, v in p.items()}, "DEMOS": str(demos),
+               "LONG_RUN": str(long_run), "STAND_IN_LOG": str(log)}  # fmt: skip
+        return subprocess.run(["bash", str(SCRIPT), "long_train"], env=env, capture_output=True,
+                              text=True, timeout=300)  # fmt: skip
+
+    res = long_train({t: 80 for t in want} | {"PullCube-v1": 11})  # what the fine-tune left
+    assert res.returncode != 0 and "'PullCube-v1': 11" in res.stderr
+    assert "run long_demos first" in res.stderr and not long_run.exists()
+    res = long_train({t: 80 for t in want})
+    assert res.returncode == 0, res.stderr
+    (train,) = [json.loads(x) for x in log.read_text().splitlines()]
+    a = _args(train)
+    assert train[0] == "train" and a["out"] == str(long_run) and a["resume"] == "true"
+    assert (a["steps"], a["lr"], a["lr_schedule"], a["warmup"], a["augment"]) == (
+        "12000", "5e-4", "cosine", "200", "true")  # fmt: skip
+    assert [round(f * 12000) for f in yaml.safe_load(a["snapshots"])] == [9000]
+    assert (long_run / "checkpoint.pt").read_bytes() == b"step 6000"
+    assert (long_run / "logs" / "scalars.csv").is_file()
+    # a rerun resumes the run's own state: the copy is not made again
+    (long_run / "checkpoint.pt").write_bytes(b"step 6050")
+    assert long_train({t: 80 for t in want}).returncode == 0
+    assert (long_run / "checkpoint.pt").read_bytes() == b"step 6050"
