@@ -62,7 +62,8 @@
 # with VARIATION=$(cat outputs/ten_task/variations/second_variation) if var_choose names one.
 # Environment: CKPT, CAL, OUT, RESULTS (below), NICE (default 0), WORKERS (collector workers,
 # default 2); RUN, STEPS and SNAPSHOTS (the training run, its final step and its snapshots' steps);
-# DEMOS (the demo root long_train checks, default data/demos); BIN (the virtual environment's bin folder; tests/test_run_study.py points it at a stand-in).
+# DEMOS (the demo root long_train checks, default data/demos); BIN (the virtual environment's
+# bin folder; tests/test_run_study.py points it at a stand-in).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${BIN:-.venv/bin}
