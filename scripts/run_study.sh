@@ -58,6 +58,14 @@
 #   long_demos       the ten-task run's 80 train demos per task again, from its demo manifest
 #   long_train       the ten-task run extended from step 6,000 by a warm restart to LONG_STEPS
 #                    (default 12000) in LONG_RUN (default runs/ten_task_long), a snapshot at 9,000
+#   long_choose      the finished run's policy and 9,000-step snapshot -> LONG (default
+#                    checkpoints/ten_task_long), its calibration (shared, per head)
+#   long_select      the selector: offline sweep, online check on calib seeds 1,000,640-659
+#   long_study       greedy, ua-uncalibrated, ua-calibrated on test seeds 2,000,400-499
+#   long_base        the 6,000-step model's greedy on the same seeds
+#   long_default     the longer model's greedy on the six-task model's six tasks and its seeds
+#                    2,000,000-049, every task cut at 10 keyframes (the default-checkpoint rule)
+#   long_report      docs/results/long_study.json (its policies compared across checkpoints)
 # The var_* stages from var_calib_demos on take VARIATION (default distractors); run them again
 # with VARIATION=$(cat outputs/ten_task/variations/second_variation) if var_choose names one.
 # Environment: CKPT, CAL, OUT, RESULTS (below), NICE (default 0), WORKERS (collector workers,
@@ -529,6 +537,67 @@ assert not short, f'train demos per task {short}, the run had 80: run long_demos
     checkpoint_every=50 threads=2 progress=false out="$LONG_RUN"
 }
 
+LONG=${LONG:-checkpoints/ten_task_long}
+LONG_OUT=$OUT/long
+SIX_TASKS="[PickCube-v1,PushCube-v1,PullCube-v1,StackCube-v1,PlaceSphere-v1,LiftPegUpright-v1]"
+
+stage_long_choose() {
+  # the registered policy is the run's final one, whatever its validation says
+  py "import sys, torch
+step = torch.load(sys.argv[1], map_location='cpu', weights_only=False)['step']
+sys.exit(f'{sys.argv[1]} is at step {step} of {sys.argv[2]}: finish training first (long_train)'
+         if step < int(sys.argv[2]) else 0)" "$LONG_RUN/checkpoint.pt" "$LONG_STEPS"
+  mkdir -p "$LONG/calibration"
+  [ -f "$LONG/policy.pt" ] || cp "$LONG_RUN/policy.pt" "$LONG/policy.pt"
+  [ -f "$LONG/policy_step9000.pt" ] || cp "$LONG_RUN/policy_step9000.pt" "$LONG/policy_step9000.pt"
+  [ -f "$LONG/calibration/temperatures.json" ] ||
+    run "$U" calibrate write_shipped=true checkpoint="$LONG/policy.pt" out="$LONG/calibration"
+  [ -f "$LONG/calibration/per_head/temperatures.json" ] ||
+    run "$U" calibrate write_shipped=true checkpoint="$LONG/policy.pt" per_head=true plots=false \
+      out="$LONG/calibration/per_head"
+}
+
+stage_long_select() {
+  [ -f "$LONG/calibration/selector.json" ] || run "$U" sweep write_shipped=true \
+    checkpoint="$LONG/policy.pt" "tasks=$(kept_tasks)" "taus=[1.5,2,3,5]" "search_sizes=[10,20]" \
+    "betas=[0.3,0.5]" "region_thresholds=[0.05]" released=true \
+    "temperature_modes=[shared,per_head]" out="$LONG/calibration/selector.json"
+  run "$U" online-check write_shipped=true checkpoint="$LONG/policy.pt" \
+    selector_file="$LONG/calibration/selector.json" \
+    temperatures="$LONG/calibration/temperatures.json" \
+    per_head_temperatures="$LONG/calibration/per_head/temperatures.json" "tasks=$(kept_tasks)" \
+    seed_offset=640 workers="$WORKERS" max_keyframes_per_task="$CUTS" out="$LONG_OUT/online_check"
+}
+
+stage_long_study() {
+  run "$U" evaluate checkpoint="$LONG/policy.pt" selector_file="$LONG/calibration/selector.json" \
+    temperatures="$(CAL="$LONG/calibration" winner_temperatures)" "tasks=$(kept_tasks)" \
+    seed_offset=400 episodes=100 "strategies=[greedy,ua-uncalibrated,ua-calibrated]" \
+    "${POOL[@]}" out="$LONG_OUT/study"
+}
+
+stage_long_base() {
+  run "$U" evaluate checkpoint="$CKPT" selector_file=null temperatures="$CAL/temperatures.json" \
+    "tasks=$(kept_tasks)" seed_offset=400 episodes=100 "strategies=[greedy]" "${POOL[@]}" \
+    out="$LONG_OUT/base"
+}
+
+stage_long_default() {
+  run "$U" evaluate checkpoint="$LONG/policy.pt" selector_file=null \
+    temperatures="$LONG/calibration/temperatures.json" "tasks=$SIX_TASKS" seed_offset=0 \
+    episodes=50 "strategies=[greedy]" collector.branching=true "collector.workers=$WORKERS" \
+    collector.max_keyframes=10 progress=false out="$LONG_OUT/default"
+}
+
+stage_long_report() {
+  local S="$LONG_OUT/study"
+  run "$U" study write_shipped=true across_policies=true \
+    "arms=[greedy=$S,ua-calibrated=$S,ua-uncalibrated=$S,greedy-6000=$LONG_OUT/base:greedy]" \
+    "primary=[ua-calibrated vs greedy]" \
+    "secondary=[greedy vs greedy-6000,ua-calibrated vs ua-uncalibrated]" \
+    temperatures="$(CAL="$LONG/calibration" winner_temperatures)" out="$RESULTS/long_study.json"
+}
+
 ALL=(policy calib_demos calibrate sweep online screen calib_rollouts failure_calib study released
   quality report test_demos failure)
 stages=("$@")
@@ -538,7 +607,9 @@ for s in "${stages[@]}"; do
     echo "unknown stage '$s'; stages: ${ALL[*]}; var_experts var_degradation var_choose" \
       "var_calib_demos var_calibrate var_sweep var_online var_study var_report;" \
       "tune tune_freeze tuned_study tuned_global tuned_report failure_cv;" \
-      "oc_train oc_calibrate oc_choose oc_select oc_study oc_report; long_demos long_train" >&2
+      "oc_train oc_calibrate oc_choose oc_select oc_study oc_report;" \
+      "long_demos long_train long_choose long_select long_study long_base long_default" \
+      "long_report" >&2
     exit 2
   fi
 done

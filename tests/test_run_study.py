@@ -409,3 +409,63 @@ def test_the_fifth_study_extends_the_ten_task_run_on_its_own_demos(study, tmp_pa
     (long_run / "checkpoint.pt").write_bytes(b"step 6050")
     assert long_train({t: 80 for t in want}).returncode == 0
     assert (long_run / "checkpoint.pt").read_bytes() == b"step 6050"
+
+
+def test_the_fifth_study_s_stages_choose_the_final_policy_and_the_registered_seeds(study):
+    run, commands, p = study
+    out, results = p["OUT"], p["RESULTS"]
+    long_run, long = p["OUT"].parent / "long_run", p["OUT"].parent / "long"
+    p.update({"LONG_RUN": long_run, "LONG": long})
+    long_run.mkdir()
+    torch.save({"step": 9000}, long_run / "checkpoint.pt")
+
+    def stages(*names):
+        env = {**os.environ, **{k: str(v) for k, v in p.items()},
+               "STAND_IN_LOG": str(out.parent / "commands.jsonl")}  # fmt: skip
+        (out.parent / "commands.jsonl").unlink(missing_ok=True)
+        return subprocess.run(["bash", str(SCRIPT), *names], env=env, capture_output=True,
+                              text=True, timeout=300)  # fmt: skip
+
+    res = stages("long_choose")
+    assert res.returncode != 0 and "at step 9000 of 12000: finish training first" in res.stderr
+    assert not (long / "policy.pt").exists()
+    torch.save({"step": 12000}, long_run / "checkpoint.pt")
+    for name in ("policy.pt", "policy_step9000.pt"):
+        (long_run / name).write_text(name)
+    res = stages("long_choose")
+    assert res.returncode == 0, res.stderr
+    assert (long / "policy.pt").read_text() == "policy.pt"
+    assert (long / "policy_step9000.pt").read_text() == "policy_step9000.pt"
+    shared, heads = commands()
+    assert shared[0] == heads[0] == "calibrate"
+    assert _args(shared)["out"] == f"{long}/calibration" and "per_head" not in _args(shared)
+    assert _args(heads)["per_head"] == "true"
+    _write_screen(out)  # PullCubeTool at 0 of 30: dropped
+    res = stages("long_select")
+    assert res.returncode == 0, res.stderr
+    sweep, online = commands()
+    assert sweep[0] == "sweep" and _args(sweep)["checkpoint"] == f"{long}/policy.pt"
+    o = _args(online)
+    assert (o["seed_offset"], o["tasks"]) == ("640", "[PickCube-v1,PushCube-v1]")
+    _write(long / "calibration" / "selector.json", {"chosen": {"temperature_mode": "per_head"}})
+    res = stages("long_study", "long_base", "long_default", "long_report")
+    assert res.returncode == 0, res.stderr
+    ev, base, default, rep = commands()
+    e, b, d, r = map(_args, (ev, base, default, rep))
+    assert (e["checkpoint"], e["seed_offset"], e["episodes"]) == (f"{long}/policy.pt", "400", "100")
+    assert e["temperatures"] == f"{long}/calibration/per_head/temperatures.json"  # the winner's
+    assert e["strategies"] == "[greedy,ua-uncalibrated,ua-calibrated]"
+    # the 6,000-step model on the same seeds and tasks, greedy only
+    assert (b["checkpoint"], b["seed_offset"], b["episodes"], b["tasks"]) == (
+        str(p["CKPT"]), "400", "100", e["tasks"])  # fmt: skip
+    assert b["strategies"] == "[greedy]"
+    # the default-checkpoint rule: the six-task model's six tasks, its seeds, its cut
+    assert (d["seed_offset"], d["episodes"], d["collector.max_keyframes"]) == ("0", "50", "10")
+    assert yaml.safe_load(d["tasks"]) == ["PickCube-v1", "PushCube-v1", "PullCube-v1",
+                                          "StackCube-v1", "PlaceSphere-v1", "LiftPegUpright-v1"]  # fmt: skip
+    assert "collector.max_keyframes_per_task" not in d
+    assert rep[0] == "study" and r["across_policies"] == "true"
+    assert r["primary"] == "[ua-calibrated vs greedy]"
+    assert r["secondary"] == "[greedy vs greedy-6000,ua-calibrated vs ua-uncalibrated]"
+    assert f"greedy-6000={out}/long/base:greedy" in r["arms"]
+    assert r["out"] == f"{results}/long_study.json"

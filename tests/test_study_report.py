@@ -186,11 +186,32 @@ def test_study_errors(folders, tmp_path):
             {"greedy": (root / "main", "greedy")}, primary=[("nobody", "greedy")], n_boot=10
         )
     other = _folder(tmp_path / "other", {"greedy": _draw([0.5] * 3, 9)}, sha="ff" * 32)
-    with pytest.raises(ConfigError, match="differ in checkpoint_sha256"):
+    with pytest.raises(ConfigError, match="differ in checkpoint_sha256.*across_policies=true"):
         study_document(
             {"greedy": (other, "greedy"), "ua-calibrated": (root / "main", "ua-calibrated")},
             n_boot=10,
         )
+    test_split = _folder(tmp_path / "calib", {"greedy": _draw([0.5] * 3, 9)}, split="calib")
+    with pytest.raises(ConfigError, match="differ in split"):  # policies: still one split
+        study_document({"greedy": (test_split, "greedy"), "ua": (root / "main", "ua-calibrated")},
+                       n_boot=10, across_policies=True)  # fmt: skip
+
+
+def test_policies_compared_on_the_same_seeds(tmp_path):
+    # one policy's greedy against another's on the same seeds: the paired difference by hand
+    longer = {t: {s: True for s in SEEDS} for t in TASKS}  # every seed
+    shorter = {t: {s: s % 4 == 0 for s in SEEDS} for t in TASKS}  # one seed in four
+    a = _folder(tmp_path / "long", {"greedy": longer}, sha="aa" * 32)
+    b = _folder(tmp_path / "short", {"greedy": shorter}, sha="bb" * 32)
+    doc = study_document({"greedy": (a, "greedy"), "greedy-short": (b, "greedy")},
+                         primary=[("greedy", "greedy-short")], n_boot=200,
+                         across_policies=True)  # fmt: skip
+    assert doc["checkpoint_sha256"] == "aa" * 32  # the primary's first arm's policy
+    assert doc["arms"]["greedy"]["checkpoint_sha256"] == "aa" * 32
+    assert doc["arms"]["greedy-short"]["checkpoint_sha256"] == "bb" * 32
+    (c,) = doc["comparisons"]
+    assert c["pairs"] == len(TASKS) * len(SEEDS) and c["diff_points"] == pytest.approx(75.0)
+    assert (c["a_only"], c["b_only"]) == (len(TASKS) * 30, 0)
 
 
 def test_the_study_command_writes_json_and_figure(folders, tmp_path, capsys):

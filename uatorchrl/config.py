@@ -554,6 +554,11 @@ class StudyConfig:
         None,
     )
     tasks: list[str] | None = _help("null: every task an arm ran", None)
+    across_policies: bool = _help(
+        "arms may come from different checkpoints (policies compared on the same seeds; each "
+        "arm records its checkpoint_sha256); off: refused",
+        False,
+    )
     moves_baseline: str | None = _help(
         "the arm the selector moves are paired with (study.json's selector_moves: every other "
         "arm with a keyframe log); null: none",

@@ -287,6 +287,7 @@ def study_document(
     n_boot: int = 10_000,
     seed: int = 0,
     secondary_seeds: int | None = None,
+    across_policies: bool = False,
 ) -> dict[str, Any]:
     """``study.json`` from evaluation folders (module docstring).
 
@@ -298,6 +299,10 @@ def study_document(
         n_boot, seed: the paired bootstrap.
         secondary_seeds: the secondary comparisons use only the first (smallest) this many
             seeds per task that both arms ran (their ``seeds_per_task``); None: every shared seed.
+        across_policies: the arms may come from different checkpoints (e.g. one policy's greedy
+            against a longer-trained one's on the same seeds); each arm then records its
+            ``checkpoint_sha256``, and the document's is the first primary comparison's first
+            arm's. Off: arms of different checkpoints are refused.
 
     Raises:
         ConfigError: a missing folder or strategy, arms of different checkpoints or splits, a
@@ -310,20 +315,26 @@ def study_document(
     loaded, runs = {}, {}
     for name, (folder, strategy) in arms.items():
         loaded[name], runs[name] = load_arm(folder, strategy)
-    for key in ("checkpoint_sha256", "split"):
+    for key in ("split",) if across_policies else ("checkpoint_sha256", "split"):
         values = {n: r.get(key) for n, r in runs.items()}
         if len(set(values.values())) > 1:
+            fix = "" if across_policies else " (across_policies=true compares policies)"
             raise ConfigError(
-                f"the arms differ in {key}: {values}; a study pairs one policy's seeds"
+                f"the arms differ in {key}: {values}; a study pairs one policy's seeds{fix}"
             )
     if tasks is None:
         tasks = list(dict.fromkeys(t for arm in loaded.values() for t, _ in arm))
     seeds = sorted({s for arm in loaded.values() for t, s in arm if t in tasks})
-    run = next(iter(runs.values()))
+    lead = primary[0][0] if across_policies and primary else next(iter(runs))
+    run = runs[lead]
+    described = {n: {"folder": str(f), "strategy": s} for n, (f, s) in arms.items()}
+    if across_policies:
+        for n in described:
+            described[n]["checkpoint_sha256"] = runs[n].get("checkpoint_sha256")
     return {
         "checkpoint_sha256": run.get("checkpoint_sha256"),
         "seeds": {"split": run.get("split"), "first": seeds[0], "count": len(seeds)},
-        "arms": {n: {"folder": str(f), "strategy": s} for n, (f, s) in arms.items()},
+        "arms": described,
         "tasks": _task_table(loaded, tasks),
         "comparisons": _comparisons(
             loaded, tasks, primary, secondary, n_boot, seed, secondary_seeds
@@ -914,6 +925,7 @@ def study(cfg) -> dict[str, Any]:
         tasks=cfg.tasks,
         n_boot=int(cfg.bootstrap),
         seed=int(cfg.seed),
+        across_policies=bool(getattr(cfg, "across_policies", False)),
     )
     base = cfg.moves_baseline
     if base and (base in arms or base != "greedy"):
