@@ -38,11 +38,15 @@ STUDY_TASKS = ["PickCube-v1", "PushCube-v1", "PullCube-v1", "StackCube-v1", "Lif
 STUDIES = [  # the registered studies' reports; each joins the policy it ran (by file hash)
     "docs/results/study.json", "docs/results/distractors/study.json",
     "docs/results/tuned_study.json", "docs/results/overconfident_study.json",
+    "docs/results/long_study.json",
 ]  # fmt: skip
 BASE = [  # the ten-task run's snapshots (batch 8, augmentation on)
     ("ten_task_step1500", 1500, "checkpoints/ten_task/policy_step1500.pt"),
     ("ten_task_step3000", 3000, "checkpoints/ten_task/policy_step3000.pt"),
     ("ten_task", 6000, "checkpoints/ten_task/policy.pt"),
+    # its extension by a warm restart (the fifth study), once `run_study.sh long_choose` ran
+    ("ten_task_long_step9000", 9000, "checkpoints/ten_task_long/policy_step9000.pt"),
+    ("ten_task_long", 12000, "checkpoints/ten_task_long/policy.pt"),
 ]
 
 
@@ -120,7 +124,7 @@ def main() -> None:
     p.add_argument("--out", default="outputs/ten_task/regimes")
     p.add_argument("--results", default="docs/results/regimes.json")
     a = p.parse_args()
-    todo = [("ten-task run", *b) for b in BASE]
+    todo = [("ten-task run", *b) for b in BASE if (ROOT / b[2]).is_file()]
     for folder in a.finetune:
         todo += [("fine-tune", *f) for f in _finetune(ROOT / folder, a.finetune_from)]
     chosen = ROOT / a.chosen / "policy.pt"
@@ -157,7 +161,7 @@ def main() -> None:
     # the fine-tune's series starts at the policy it was fine-tuned from
     start = [dict(p, run="fine-tune") for p in policies
              if p["run"] != "fine-tune" and p["training_steps"] == a.finetune_from]  # fmt: skip
-    drawn = policies + (start if len(policies) > len(BASE) else [])
+    drawn = policies + (start if any(p["run"] == "fine-tune" for p in policies) else [])
     fig = temperature_figure(drawn, results.parent / "temperature_vs_training.png",
                              tasks=STUDY_TASKS, title="Fitted temperature against training "
                              "(T > 1: over-confident)\ndashed: the fine-tune on 10 demos per "
