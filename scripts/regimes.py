@@ -145,11 +145,10 @@ def main() -> None:
         policies.append({
             "name": name, "run": run, "training_steps": steps, "checkpoint": ckpt,
             "checkpoint_sha256": sha, "calibration": summary,
-            "studies": studies_of(sha, [ROOT / r for r in a.studies]),
+            # keyed by the report's path as given (relative to the project), not this machine's
+            "studies": {r: v for r in a.studies
+                        for v in studies_of(sha, [ROOT / r]).values()},
         })  # fmt: skip
-        # the report's path as given (relative to the project), not this machine's
-        policies[-1]["studies"] = {str(Path(k).relative_to(ROOT)): v
-                                   for k, v in policies[-1]["studies"].items()}  # fmt: skip
         c = summary["tasks_above"]
         print(f"{name}: median T {summary['median_temperature']:.3f}, T > {c['threshold']} on "
               f"{c['count']} of {c['of']} study tasks")  # fmt: skip
