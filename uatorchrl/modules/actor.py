@@ -288,8 +288,9 @@ class VoxelActor(TensorDictModuleBase):
         # The V^3 features leave the 10-channel input conv (PyTorch's own kernel) contiguous;
         # the patchify conv and the decoder's concat + 3x3x3 conv then each reorder them, and
         # their gradients, to channels-last. Reordered once here instead: a float32 training
-        # step 1.13x faster ("cpu" config, batch 8, 1 thread, AMD EPYC AVX2 VM, 2026-12-24;
-        # `python benchmarks/actor.py --feats-layouts`), logits and gradients bit-identical.
+        # step 1.20x faster and a decision 1.26x ("cpu" config, batch 8, 2 threads, AMD EPYC
+        # AVX2 VM, 2026-12-24; `python benchmarks/actor.py --feats-layouts`), logits and
+        # gradients bit-identical.
         self._feats_format = torch.channels_last_3d
 
     @classmethod
