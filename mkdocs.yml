@@ -15,6 +15,7 @@ nav:
       - Ten-task study: studies/ten-task.md
       - Under distractors: studies/distractors.md
       - Tuned per task: studies/tuned.md
+      - An over-confident policy: studies/overconfident.md
       - Six-task study: studies/six-task.md
       - Temperatures per policy: results/regimes.md
       - Where and when they ran: studies/provenance.md
