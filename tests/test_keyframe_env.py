@@ -182,6 +182,43 @@ def _untimeable(*args, **kwargs):
     raise RuntimeError("Fail to parameterize path")
 
 
+def test_a_plan_of_zero_waypoints_is_reached_without_running_it(env, monkeypatch):
+    """mplib can report Success with an empty path when the goal is within its resolution of
+    the arm; ManiSkill's follow_path would then raise UnboundLocalError in the worker (it steps
+    zero times). The keyframe counts as reached, nothing is executed, RRTConnect is not tried."""
+    import numpy as np
+
+    td = _reset(env, 0)
+    before = td["observation", "tcp_pose"].clone()
+    planner = env._planner
+    calls = []
+
+    follow = planner.follow_path  # ManiSkill's own: it raises on an empty path
+
+    def screw(pose, dry_run=False, refine_steps=0):  # as ManiSkill's, with mplib's empty plan
+        calls.append(("screw", dry_run))
+        plan = {"status": "Success", "position": np.zeros((0, 7)), "velocity": np.zeros((0, 7))}
+        return plan if dry_run else planner.follow_path(plan, refine_steps=refine_steps)
+
+    def follow_path(*args, **kwargs):
+        calls.append("follow_path")
+        return follow(*args, **kwargs)
+
+    def rrt(*args, **kwargs):
+        calls.append("rrt")
+        raise AssertionError("not to be called")
+
+    monkeypatch.setattr(planner, "move_to_pose_with_screw", screw)
+    monkeypatch.setattr(planner, "move_to_pose_with_RRTConnect", rrt)
+    monkeypatch.setattr(planner, "follow_path", follow_path)
+    action = _stay(td)
+    action[:3] += torch.tensor([0.0, 0.0, 0.002])  # 2 mm: past the env's own "already there"
+    out = env.step(td.set("action", action))["next"]
+    assert calls == [("screw", True)]
+    assert not bool(out["planning_failed"]) and int(out["keyframe"]) == 1
+    assert float((out["observation", "tcp_pose"][:3] - before[:3]).norm()) < 1e-3  # not moved
+
+
 @pytest.mark.parametrize("rrt_too", [False, True])
 def test_an_untimeable_plan_is_a_planning_failure_not_a_crash(env, monkeypatch, rrt_too):
     """A screw plan mplib cannot time falls back to RRTConnect like a screw plan that fails;

@@ -421,15 +421,28 @@ def _place_distractors(task_env, spec: DistractorSpec, scene_bounds: Sequence[fl
 _TOPP_FAILURE = "Fail to parameterize path"
 
 
-def _plan_and_run(move: Callable[..., Any], pose: Any, refine_steps: int) -> Any:
-    """``move(pose, refine_steps=...)``, with a path that cannot be timed returned as ``-1`` (the
-    motion planner's "no plan"), like any other planning failure; other errors propagate."""
+def _plan_and_run(
+    move: Callable[..., Any], follow: Callable[..., Any], pose: Any, refine_steps: int
+) -> Any:
+    """Plan with ``move(pose, dry_run=True)`` and run the plan with ``follow(plan,
+    refine_steps=...)``: what ``move(pose, refine_steps=...)`` does, with two plans it cannot run
+    handled. A path that cannot be timed returns ``-1`` (the motion planner's "no plan"), like
+    any other planning failure; other errors propagate. A successful plan of zero waypoints (the
+    goal within the planner's resolution of where the arm is) runs nothing and counts as
+    reached: ManiSkill's ``follow_path`` would step the env zero times and fail on returning the
+    step it never took (``UnboundLocalError``; seen on the fifth study's StackPyramid-v1 seed
+    2,000,435, 2026-12-24), or, with refine steps, index the empty path."""
     try:
-        return move(pose, refine_steps=refine_steps)
+        plan = move(pose, dry_run=True)
     except RuntimeError as err:
         if _TOPP_FAILURE not in str(err):
             raise
         return -1
+    if isinstance(plan, int):  # -1: no plan
+        return plan
+    if len(plan["position"]) == 0:
+        return "reached"
+    return follow(plan, refine_steps=refine_steps)
 
 
 class ManiSkillKeyframeEnv(EnvBase):
@@ -906,11 +919,16 @@ class ManiSkillKeyframeEnv(EnvBase):
         seed_motion_planner(planning_seed(self._episode_seed, self._keyframe))
         with contextlib.redirect_stdout(io.StringIO()):  # the solver prints planner statuses
             with CLOCK.stage("screw"):
-                res = _plan_and_run(planner.move_to_pose_with_screw, pose, self.refine_steps)
+                res = _plan_and_run(
+                    planner.move_to_pose_with_screw, planner.follow_path, pose, self.refine_steps
+                )
             if isinstance(res, int) and res == -1:
                 with CLOCK.stage("RRTConnect"):
                     res = _plan_and_run(
-                        planner.move_to_pose_with_RRTConnect, pose, self.refine_steps
+                        planner.move_to_pose_with_RRTConnect,
+                        planner.follow_path,
+                        pose,
+                        self.refine_steps,
                     )
         return not (isinstance(res, int) and res == -1)
 
