@@ -478,23 +478,36 @@ print(ok[0]['checkpoint']); print(ok[0]['name'])" "$RESULTS/regimes.json")
   echo "chosen: ${chosen[1]} -> $OC/policy.pt; run oc_calibrate again to add its per-head T" >&2
 }
 
+# A new policy's selector, chosen as the first study chose it on calib data only: the offline
+# sweep into <folder>/calibration/selector.json (kept once made), then the online check on 20
+# calib seeds per task from <seed offset>. Its study: the three arms on test seeds 2,000,400-499.
+# Args: the policy's folder, its output folder, the online check's seed offset.
+select_policy() {
+  local dir=$1 out=$2 offset=$3
+  [ -f "$dir/calibration/selector.json" ] || run "$U" sweep write_shipped=true \
+    checkpoint="$dir/policy.pt" "tasks=$(kept_tasks)" "taus=[1.5,2,3,5]" "search_sizes=[10,20]" \
+    "betas=[0.3,0.5]" "region_thresholds=[0.05]" released=true \
+    "temperature_modes=[shared,per_head]" out="$dir/calibration/selector.json"
+  run "$U" online-check write_shipped=true checkpoint="$dir/policy.pt" \
+    selector_file="$dir/calibration/selector.json" temperatures="$dir/calibration/temperatures.json" \
+    per_head_temperatures="$dir/calibration/per_head/temperatures.json" "tasks=$(kept_tasks)" \
+    seed_offset="$offset" workers="$WORKERS" max_keyframes_per_task="$CUTS" out="$out/online_check"
+}
+
+study_policy() {
+  local dir=$1 out=$2
+  run "$U" evaluate checkpoint="$dir/policy.pt" selector_file="$dir/calibration/selector.json" \
+    temperatures="$(CAL="$dir/calibration" winner_temperatures)" "tasks=$(kept_tasks)" \
+    seed_offset=400 episodes=100 "strategies=[greedy,ua-uncalibrated,ua-calibrated]" \
+    "${POOL[@]}" out="$out/study"
+}
+
 stage_oc_select() {
-  # the selector chosen as the first study chose it, on calib data only (calib seeds 1,000,600+)
-  [ -f "$OC/calibration/selector.json" ] || run "$U" sweep write_shipped=true checkpoint="$OC/policy.pt" \
-    "tasks=$(kept_tasks)" "taus=[1.5,2,3,5]" "search_sizes=[10,20]" "betas=[0.3,0.5]" \
-    "region_thresholds=[0.05]" released=true "temperature_modes=[shared,per_head]" \
-    out="$OC/calibration/selector.json"
-  run "$U" online-check write_shipped=true checkpoint="$OC/policy.pt" \
-    selector_file="$OC/calibration/selector.json" temperatures="$OC/calibration/temperatures.json" \
-    per_head_temperatures="$OC/calibration/per_head/temperatures.json" "tasks=$(kept_tasks)" \
-    seed_offset=600 workers="$WORKERS" max_keyframes_per_task="$CUTS" out="$OC_OUT/online_check"
+  select_policy "$OC" "$OC_OUT" 600  # calib seeds 1,000,600-619
 }
 
 stage_oc_study() {
-  run "$U" evaluate checkpoint="$OC/policy.pt" selector_file="$OC/calibration/selector.json" \
-    temperatures="$(CAL="$OC/calibration" winner_temperatures)" "tasks=$(kept_tasks)" \
-    seed_offset=400 episodes=100 "strategies=[greedy,ua-uncalibrated,ua-calibrated]" \
-    "${POOL[@]}" out="$OC_OUT/study"
+  study_policy "$OC" "$OC_OUT"
 }
 
 stage_oc_report() {
@@ -558,22 +571,11 @@ sys.exit(f'{sys.argv[1]} is at step {step} of {sys.argv[2]}: finish training fir
 }
 
 stage_long_select() {
-  [ -f "$LONG/calibration/selector.json" ] || run "$U" sweep write_shipped=true \
-    checkpoint="$LONG/policy.pt" "tasks=$(kept_tasks)" "taus=[1.5,2,3,5]" "search_sizes=[10,20]" \
-    "betas=[0.3,0.5]" "region_thresholds=[0.05]" released=true \
-    "temperature_modes=[shared,per_head]" out="$LONG/calibration/selector.json"
-  run "$U" online-check write_shipped=true checkpoint="$LONG/policy.pt" \
-    selector_file="$LONG/calibration/selector.json" \
-    temperatures="$LONG/calibration/temperatures.json" \
-    per_head_temperatures="$LONG/calibration/per_head/temperatures.json" "tasks=$(kept_tasks)" \
-    seed_offset=640 workers="$WORKERS" max_keyframes_per_task="$CUTS" out="$LONG_OUT/online_check"
+  select_policy "$LONG" "$LONG_OUT" 640  # calib seeds 1,000,640-659
 }
 
 stage_long_study() {
-  run "$U" evaluate checkpoint="$LONG/policy.pt" selector_file="$LONG/calibration/selector.json" \
-    temperatures="$(CAL="$LONG/calibration" winner_temperatures)" "tasks=$(kept_tasks)" \
-    seed_offset=400 episodes=100 "strategies=[greedy,ua-uncalibrated,ua-calibrated]" \
-    "${POOL[@]}" out="$LONG_OUT/study"
+  study_policy "$LONG" "$LONG_OUT"
 }
 
 stage_long_base() {
@@ -600,20 +602,28 @@ stage_long_report() {
 
 ALL=(policy calib_demos calibrate sweep online screen calib_rollouts failure_calib study released
   quality report test_demos failure)
-stages=("$@")
-[ ${#stages[@]} -gt 0 ] || stages=("${ALL[@]}")
-for s in "${stages[@]}"; do
-  if ! declare -F "stage_$s" >/dev/null; then
-    echo "unknown stage '$s'; stages: ${ALL[*]}; var_experts var_degradation var_choose" \
-      "var_calib_demos var_calibrate var_sweep var_online var_study var_report;" \
-      "tune tune_freeze tuned_study tuned_global tuned_report failure_cv;" \
-      "oc_train oc_calibrate oc_choose oc_select oc_study oc_report;" \
-      "long_demos long_train long_choose long_select long_study long_base long_default" \
-      "long_report" >&2
-    exit 2
-  fi
-done
-for s in "${stages[@]}"; do
-  echo "== $s ($(date -u +%H:%M:%S))" >&2
-  "stage_$s"
-done
+# The stages run from main, and main and exit are read as one line: a run takes hours, and bash
+# reads a script as it goes, so an edit of this file during a run would otherwise be read from
+# the old offset once the stages end.
+main() {
+  local s stages
+  stages=("$@")
+  [ ${#stages[@]} -gt 0 ] || stages=("${ALL[@]}")
+  for s in "${stages[@]}"; do
+    if ! declare -F "stage_$s" >/dev/null; then
+      echo "unknown stage '$s'; stages: ${ALL[*]}; var_experts var_degradation var_choose" \
+        "var_calib_demos var_calibrate var_sweep var_online var_study var_report;" \
+        "tune tune_freeze tuned_study tuned_global tuned_report failure_cv;" \
+        "oc_train oc_calibrate oc_choose oc_select oc_study oc_report;" \
+        "long_demos long_train long_choose long_select long_study long_base long_default" \
+        "long_report" >&2
+      exit 2
+    fi
+  done
+  for s in "${stages[@]}"; do
+    echo "== $s ($(date -u +%H:%M:%S))" >&2
+    "stage_$s"
+  done
+}
+
+main "$@"; exit
