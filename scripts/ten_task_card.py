@@ -7,7 +7,8 @@ rewrites the blocks between ``<!-- BEGIN TEN_TASK_SUMMARY ... -->`` / ``<!-- END
 successes on seeds 2,000,000-049 are its model card's table (its own study, every task cut at 10
 keyframes). ``OVERCONFIDENT_SUCCESS``: the over-confident fine-tune's greedy success per task,
 from the fourth study's greedy arm (``outputs/ten_task/overconfident/study``, test seeds
-2,000,400-499; a task whose arm is unfinished is listed as such).
+2,000,400-499; a task whose arm is unfinished is listed as such), beside the 6,000-step model's
+greedy on the same seeds (``outputs/ten_task/long/base``).
 
 Usage::
 
@@ -29,6 +30,7 @@ from uatorchrl.evaluation.store import read_episodes
 STUDY = Path("outputs/ten_task/study/episodes.jsonl")
 SCREEN = Path("outputs/ten_task/screen/episodes.jsonl")
 OC_STUDY = Path("outputs/ten_task/overconfident/study/episodes.jsonl")
+OC_BASE = Path("outputs/ten_task/long/base/episodes.jsonl")  # the 6,000-step model's greedy
 OC_FIRST, OC_SEEDS = 2_000_400, 100  # the fourth study's test seeds
 CARD = Path("docs/model-card.md")
 SEEDS = 150
@@ -208,50 +210,51 @@ successful episodes took 3-5 keyframes, so the cut costs it little).
 (0/30 each) and were dropped by the plan's rule before any uncertainty-aware episode. The
 issue allowed "at least eight tasks, saying why": the grid (next section)."""
     return {"TEN_TASK_SUMMARY": summary, "TEN_TASK_SUCCESS": success,
-            "OVERCONFIDENT_SUCCESS": overconfident_block(g)}  # fmt: skip
+            "OVERCONFIDENT_SUCCESS": overconfident_block()}  # fmt: skip
 
 
-def overconfident_block(ten_task: dict[str, list[dict]]) -> str:
+def overconfident_block() -> str:
     """The over-confident fine-tune's greedy success per task on the fourth study's seeds, beside
-    the ten-task model it was fine-tuned from on that model's own study seeds (other scenes:
-    context, not a paired comparison)."""
+    the ten-task model it was fine-tuned from on the same seeds (the fifth study's base arm)."""
     oc = _greedy(OC_STUDY) if OC_STUDY.parent.is_dir() else {}
+    base = _greedy(OC_BASE) if OC_BASE.parent.is_dir() else {}
     lines = [
-        f"| task | greedy success, {OC_SEEDS} test seeds | Wilson 95 % | the ten-task model "
-        "(150 other test seeds) | mean keyframes | planning failures (keyframes) |",
+        f"| task | greedy success, {OC_SEEDS} test seeds | Wilson 95 % | the ten-task model, the "
+        "same seeds | mean keyframes | planning failures (keyframes) |",
         "|---|---:|---|---:|---:|---:|",
     ]
-    done = []
+    done = {}
     for t in CUTS:
         rows = [r for r in oc.get(t, []) if OC_FIRST <= r["seed"] < OC_FIRST + OC_SEEDS]
-        base = f"{100 * _rate(ten_task[t]):.1f} %"
+        ref = [r for r in base.get(t, []) if OC_FIRST <= r["seed"] < OC_FIRST + OC_SEEDS]
+        ref_cell = f"{100 * _rate(ref):.1f} %" if len(ref) == OC_SEEDS else "(not run yet)"
         if len(rows) < OC_SEEDS:
             lines.append(f"| {t} | (the study's greedy arm: {len(rows)} of {OC_SEEDS} so far) | "
-                         f"| {base} | | |")  # fmt: skip
+                         f"| {ref_cell} | | |")  # fmt: skip
             continue
-        done.append(t)
+        done[t] = (rows, ref)
         k, n = sum(bool(r["success"]) for r in rows), len(rows)
         lo, hi = wilson_interval(k, n)
         lines.append(
-            f"| {t} | {k}/{n} = **{100 * k / n:.1f} %** | {100 * lo:.1f}-{100 * hi:.1f} % | {base} | "
-            f"{sum(r['keyframes'] for r in rows) / n:.1f} | "
+            f"| {t} | {k}/{n} = **{100 * k / n:.1f} %** | {100 * lo:.1f}-{100 * hi:.1f} % | "
+            f"{ref_cell} | {sum(r['keyframes'] for r in rows) / n:.1f} | "
             f"{sum(r['planning_failures'] for r in rows)} |"
         )
     if done:
-        ps = [_rate([r for r in oc[t] if r["seed"] >= OC_FIRST]) for t in done]
-        se = 100 * math.sqrt(sum(p * (1 - p) / OC_SEEDS for p in ps)) / len(ps)
-        base = _mean(ten_task, done)
-        lines.append(
-            f"| **mean of the {len(done)} (equal weight)** | **{100 * sum(ps) / len(ps):.1f} % ± "
-            f"{se:.1f}** | | {base[0]:.1f} % ± {base[1]:.1f} | | |"
-        )
+        mean = [_mean({t: rows for t, (rows, _) in done.items()}, list(done))]
+        if all(len(ref) == OC_SEEDS for _, ref in done.values()):
+            mean.append(_mean({t: ref for t, (_, ref) in done.items()}, list(done)))
+        cells = [f"{m:.1f} % ± {se:.1f}" for m, se in mean] + ["—"]
+        lines.append(f"| **mean of the {len(done)} (equal weight)** | **{cells[0]}** | | "
+                     f"{cells[1]} | | |")  # fmt: skip
     table = "\n".join(lines)
     return f"""**Greedy success per task** (the fourth study's greedy arm, `bash scripts/run_study.sh
-oc_study`: test seeds 2,000,400-2,000,499, used by no other study, each task cut at twice its
-longest expert demo, 2 workers, the AMD EPYC 2-core VM of 2026-12-24). Wilson 95 % score
-intervals; the mean weighs tasks equally (± `sqrt(sum p(1-p)/n) / tasks`). The ten-task
-column is the model it was fine-tuned from, on its own study's seeds 2,000,000-2,000,149:
-other scenes, so it shows the rough effect of the fine-tune, not a paired difference.
+oc_study`: test seeds 2,000,400-2,000,499, each task cut at twice its longest expert demo, 2
+workers, the AMD EPYC 2-core VM of 2026-12-24). Wilson 95 % score intervals; the mean weighs
+tasks equally (± `sqrt(sum p(1-p)/n) / tasks`). The ten-task column is the 6,000-step model it
+was fine-tuned from, greedy on the same seeds (`bash scripts/run_study.sh long_base`, the fifth
+study's arm); the paired difference, +10.8 points [+6.8, +14.8], is in
+`docs/results/overconfident_vs_base.json` ([the study page](studies/overconfident.md)).
 
 {table}"""
 
