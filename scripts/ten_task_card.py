@@ -192,7 +192,10 @@ checked from a fresh clone). It is the study's checkpoint because it has the har
 more headroom for selection (offline, its argmax lands within 2 voxels of the expert's on 63 %
 of the calib keyframes of its ten tasks; the six-task model's, on its six, 85 %), not because
 it is the better policy. What would make it the better one: more steps or more push/pull data
-(the loss was still falling slowly), and a finer grid for the insertions."""
+(the loss was still falling slowly), and a finer grid for the insertions. A lead, exploratory:
+its fine-tune on 10 demos per task without augmentation (the over-confident policy below) is
+10.8 points better greedy on the same 800 test seeds (LiftPegUpright +52, PullCube +44,
+PullCubeTool +22, PickCube -21); the fifth study trains this run longer as it was trained."""
     success = f"""### Greedy success per task (held-out test seeds)
 
 The study's greedy arm (`bash scripts/run_study.sh study`, `outputs/ten_task/study`; test seeds
