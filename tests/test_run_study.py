@@ -60,11 +60,11 @@ def study(tmp_path):
     log = tmp_path / "commands.jsonl"
     env = {**os.environ, **{k: str(v) for k, v in paths.items()}, "STAND_IN_LOG": str(log)}
 
-    def run(*stages: str) -> subprocess.CompletedProcess:
+    def run(*stages: str, **more: str) -> subprocess.CompletedProcess:
+        """The stages, with ``more`` environment variables (e.g. another stage's paths)."""
         log.unlink(missing_ok=True)
-        return subprocess.run(
-            ["bash", str(SCRIPT), *stages], env=env, capture_output=True, text=True, timeout=300
-        )
+        return subprocess.run(["bash", str(SCRIPT), *stages], env={**env, **more},
+                              capture_output=True, text=True, timeout=300)  # fmt: skip
 
     def commands() -> list[list[str]]:
         return [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
@@ -380,24 +380,20 @@ def test_the_fifth_study_extends_the_ten_task_run_on_its_own_demos(study, tmp_pa
     (p["CKPT"].parent / "logs").mkdir()
     (p["CKPT"].parent / "logs" / "scalars.csv").write_text("step,loss\n")
     want = json.loads((ROOT / "checkpoints/ten_task/demos_manifest.json").read_text())["tasks"]
-    demos, long_run, log = tmp_path / "demos", tmp_path / "long", tmp_path / "long.jsonl"
+    demos, long_run = tmp_path / "demos", tmp_path / "long"
 
     def long_train(counts: dict[str, int]) -> subprocess.CompletedProcess:
         _write(demos / "manifest.json",
                {"tasks": {t: {"splits": {"train": {"summary": {"kept": n}}}}
                           for t, n in counts.items()}})  # fmt: skip
-        log.unlink(missing_ok=True)
-        env = {**os.environ, **{k: str(v) for k, v in p.items()}, "DEMOS": str(demos),
-               "LONG_RUN": str(long_run), "STAND_IN_LOG": str(log)}  # fmt: skip
-        return subprocess.run(["bash", str(SCRIPT), "long_train"], env=env, capture_output=True,
-                              text=True, timeout=300)  # fmt: skip
+        return run("long_train", DEMOS=str(demos), LONG_RUN=str(long_run))
 
     res = long_train({t: 80 for t in want} | {"PullCube-v1": 11})  # what the fine-tune left
     assert res.returncode != 0 and "'PullCube-v1': 11" in res.stderr
     assert "run long_demos first" in res.stderr and not long_run.exists()
     res = long_train({t: 80 for t in want})
     assert res.returncode == 0, res.stderr
-    (train,) = [json.loads(x) for x in log.read_text().splitlines()]
+    (train,) = commands()
     a = _args(train)
     assert train[0] == "train" and a["out"] == str(long_run) and a["resume"] == "true"
     assert (a["steps"], a["lr"], a["lr_schedule"], a["warmup"], a["augment"]) == (
@@ -415,16 +411,11 @@ def test_the_fifth_study_s_stages_choose_the_final_policy_and_the_registered_see
     run, commands, p = study
     out, results = p["OUT"], p["RESULTS"]
     long_run, long = p["OUT"].parent / "long_run", p["OUT"].parent / "long"
-    p.update({"LONG_RUN": long_run, "LONG": long})
     long_run.mkdir()
     torch.save({"step": 9000}, long_run / "checkpoint.pt")
 
     def stages(*names):
-        env = {**os.environ, **{k: str(v) for k, v in p.items()},
-               "STAND_IN_LOG": str(out.parent / "commands.jsonl")}  # fmt: skip
-        (out.parent / "commands.jsonl").unlink(missing_ok=True)
-        return subprocess.run(["bash", str(SCRIPT), *names], env=env, capture_output=True,
-                              text=True, timeout=300)  # fmt: skip
+        return run(*names, LONG_RUN=str(long_run), LONG=str(long))
 
     res = stages("long_choose")
     assert res.returncode != 0 and "at step 9000 of 12000: finish training first" in res.stderr
