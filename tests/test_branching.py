@@ -257,6 +257,14 @@ def test_book_errors():
 
 
 # ---------------------------------------------------------------------- real episodes
+class _ShiftAfterFirst(torch.nn.Module):
+    """Greedy's translation voxel at keyframe 0, one voxel further along x from keyframe 1 on."""
+
+    def forward(self, keyframe, translation):
+        late = keyframe.reshape(-1)[0] >= 1
+        return translation + torch.tensor([1, 0, 0]) * late
+
+
 @pytest.mark.sim
 @pytest.mark.workers
 def test_branching_equals_each_strategy_alone_on_the_shipped_checkpoint(pickcube_env):
@@ -272,7 +280,7 @@ def test_branching_equals_each_strategy_alone_on_the_shipped_checkpoint(pickcube
         s: make_policy(actor, s, scaler=scaler, tau=5.0)
         for s in ("greedy", "ua-uncalibrated", "ua-calibrated")
     }
-    task, seeds, mk = "PickCube-v1", [2_000_000, 2_000_001], 3
+    task, seeds, mk = "PickCube-v1", [2_000_000, 2_000_001], 2
     # ua-calibrated+abstain: a hand-made success model on the raw max probability, its
     # threshold half-way between the two seeds' largest risks under ua-calibrated, so that one
     # seed asks for help (at its first keyframe above it) and the other is accepted
@@ -291,6 +299,15 @@ def test_branching_equals_each_strategy_alone_on_the_shipped_checkpoint(pickcube
         actor, "ua-calibrated+abstain", scaler=scaler, tau=5.0, success_model=model,
         help_threshold=thr,
     )  # fmt: skip
+    # "late": greedy at keyframe 0, one voxel off greedy's from keyframe 1 on. Its branch resets
+    # the real env, replays greedy's keyframe 0 and decides keyframe 1 itself
+    from tensordict.nn import TensorDictModule, TensorDictSequential
+
+    stages = list(make_policy(actor, "greedy", scaler=scaler, tau=5.0).module)
+    shift = TensorDictModule(_ShiftAfterFirst(), in_keys=["keyframe", ("action_index", "translation")],
+                             out_keys=[("action_index", "translation")])  # fmt: skip
+    policies["late"] = TensorDictSequential(*stages[:-1], shift, stages[-1])
+    policies["late"].shared_stages = 2
     finished = []
     got = run_branching(
         {(task, s): seeds for s in policies},
@@ -309,10 +326,16 @@ def test_branching_equals_each_strategy_alone_on_the_shipped_checkpoint(pickcube
         )
         for res in got[task, s]:
             res = dict(res)
-            branched += res.pop("branch") < res["keyframes"]
+            branch = res.pop("branch")
+            branched += branch < res["keyframes"]
+            if s == "late":  # keyframe 0 shared (replayed), the rest its own
+                assert branch == 1 and res["keyframes"] >= 2, res["seed"]
+                assert res["changed"] == res["keyframes"] - 1
             want = dict(alone[res["seed"]])
             res.pop("elapsed_seconds"), want.pop("elapsed_seconds"), want.pop("worker_pid")
-            assert res == want, (s, res["seed"])
+            assert res == want, str(
+                (s, {k: (res.get(k), want.get(k)) for k in res if k != "keyframe_log"})
+            )
     assert branched  # at least one strategy left another's episode
     # the abstaining episodes against ua-calibrated's keyframe log: it asks at the first keyframe
     # whose risk exceeds the threshold and ends there; an accepted one is ua-calibrated's episode
@@ -443,41 +466,3 @@ def test_evaluate_records_branching_results_as_rows(tiny_checkpoint, tmp_path, m
                 tiny_checkpoint, tmp_path, "collector.max_keyframes_per_task={NoSuchTask-v1: 3}"
             )
         )
-
-
-class _ShiftAfterFirst(torch.nn.Module):
-    """Greedy's translation voxel at keyframe 0, one voxel further along x from keyframe 1 on."""
-
-    def forward(self, keyframe, translation):
-        late = keyframe.reshape(-1)[0] >= 1
-        return translation + torch.tensor([1, 0, 0]) * late
-
-
-@pytest.mark.sim
-@pytest.mark.workers
-def test_a_branch_after_the_first_keyframe_replays_the_shared_prefix(pickcube_env):
-    """A strategy that leaves greedy at keyframe 1: its branch resets the real env, replays
-    greedy's keyframe 0 and decides keyframe 1 itself; the episode equals the strategy alone."""
-    from tensordict.nn import TensorDictModule, TensorDictSequential
-
-    from uatorchrl.checkpoint import load_actor
-
-    torch.set_num_threads(1)
-    actor, _ = load_actor(ROOT / "checkpoints" / "policy.pt")
-    greedy = make_policy(actor, "greedy")
-    stages = list(make_policy(actor, "greedy").module)
-    shift = TensorDictModule(_ShiftAfterFirst(), in_keys=["keyframe", ("action_index", "translation")],
-                             out_keys=[("action_index", "translation")])  # fmt: skip
-    late = TensorDictSequential(*stages[:-1], shift, stages[-1])
-    late.shared_stages = 2
-    task, seeds, mk = "PickCube-v1", [2_000_000, 2_000_001], 3
-    got = run_branching({(task, s): seeds for s in ("greedy", "late")},
-                        {"greedy": greedy, "late": late}, workers=1, max_keyframes=mk)  # fmt: skip
-    alone = {r["seed"]: r for r in run_episodes(task, late, seeds, max_keyframes=mk)}
-    for res in got[task, "late"]:
-        res = dict(res)
-        assert res.pop("branch") == 1  # keyframe 0 shared (replayed), the rest its own
-        want = dict(alone[res["seed"]])
-        res.pop("elapsed_seconds"), want.pop("elapsed_seconds"), want.pop("worker_pid")
-        assert res == want, res["seed"]
-        assert res["keyframes"] >= 2 and res["changed"] == res["keyframes"] - 1

@@ -113,6 +113,21 @@ def test_folder_joins_episodes_across_batches_and_workers():
     assert folder.remaining == set()
 
 
+def test_a_hand_over_on_the_cut_keyframe_is_not_a_truncation():
+    # the collector's max_frames_per_traj marks the cut frame truncated; the env's hand-over
+    # (nothing executed) marks it terminated: the episode ended because it asked, as the
+    # branching pool reports it (tests/test_branching.py plays both on real episodes)
+    frames = _frames([5, 5], [False, True], [False, False])
+    frames["next", "truncated"] = torch.tensor([[False], [True]])
+    frames["asked_for_help"] = torch.tensor([[False], [True]])
+    (r,) = EpisodeFolder(wanted=[5]).add(frames)
+    assert (r["truncated"], r["asked_for_help"], r["help_keyframe"], r["keyframes"]) == (
+        False, True, 1, 2)  # fmt: skip
+    frames["asked_for_help"] = torch.tensor([[False], [False]])  # the cut alone: truncated
+    (r,) = EpisodeFolder(wanted=[5]).add(frames)
+    assert r["truncated"] and "asked_for_help" not in r
+
+
 def test_folder_reports_a_seed_once():
     folder = EpisodeFolder(wanted=[5])
     assert len(folder.add(_frames([5], [True], [False]))) == 1

@@ -83,8 +83,10 @@ from test_worker_failures import _policies
 from uatorchrl.evaluation.branching import run_branching
 policies = _policies()
 print("started", flush=True)
-run_branching({{({TASK!r}, "greedy"): list(range({SEED}, {SEED} + 20))}}, policies, workers=2,
-              on_episode=lambda s, r: print("episode", r["seed"], flush=True))
+# short episodes (2 keyframes; a random actor's would run the task's 25): the run is still
+# busy with the other 39 seeds when the test kills it after the first
+run_branching({{({TASK!r}, "greedy"): list(range({SEED}, {SEED} + 40))}}, policies, workers=2,
+              max_keyframes=2, on_episode=lambda s, r: print("episode", r["seed"], flush=True))
 """
 
 

@@ -242,7 +242,11 @@ class EpisodeFolder:
                         res = {
                             "seed": s,
                             "success": bool(success[i]),
-                            "truncated": bool(truncated[i]) and not bool(success[i]),
+                            # a hand-over ends the episode (terminated), also when it falls
+                            # on the collector's cut, which marks that frame truncated
+                            "truncated": bool(truncated[i])
+                            and not bool(success[i])
+                            and not asked[i],
                             **ep,
                         }
                         if asked[i]:  # handed over at its last frame, nothing executed there
