@@ -65,7 +65,10 @@
 #   long_base        the 6,000-step model's greedy on the same seeds
 #   long_default     the longer model's greedy on the six-task model's six tasks and its seeds
 #                    2,000,000-049, every task cut at 10 keyframes (the default-checkpoint rule)
-#   long_report      docs/results/long_study.json (its policies compared across checkpoints)
+#   long_default_base, long_default_shipped
+#                    the same for the 6,000-step model and the six-task model, played here
+#   long_report      docs/results/long_study.json (its policies compared across checkpoints) and
+#                    docs/results/long_default.json (the three default-checkpoint runs, paired)
 # The var_* stages from var_calib_demos on take VARIATION (default distractors); run them again
 # with VARIATION=$(cat outputs/ten_task/variations/second_variation) if var_choose names one.
 # Environment: CKPT, CAL, OUT, RESULTS (below), NICE (default 0), WORKERS (collector workers,
@@ -584,11 +587,26 @@ stage_long_base() {
     out="$LONG_OUT/base"
 }
 
+# greedy of checkpoint $1 (temperatures $2: recorded, unused by greedy) on the six-task model's
+# six tasks and test seeds 2,000,000-049, every task cut at 10 keyframes -> $LONG_OUT/$3
+default_run() {
+  run "$U" evaluate checkpoint="$1" selector_file=null temperatures="$2" "tasks=$SIX_TASKS" \
+    seed_offset=0 episodes=50 "strategies=[greedy]" collector.branching=true \
+    "collector.workers=$WORKERS" collector.max_keyframes=10 progress=false out="$LONG_OUT/$3"
+}
+
 stage_long_default() {
-  run "$U" evaluate checkpoint="$LONG/policy.pt" selector_file=null \
-    temperatures="$LONG/calibration/temperatures.json" "tasks=$SIX_TASKS" seed_offset=0 \
-    episodes=50 "strategies=[greedy]" collector.branching=true "collector.workers=$WORKERS" \
-    collector.max_keyframes=10 progress=false out="$LONG_OUT/default"
+  default_run "$LONG/policy.pt" "$LONG/calibration/temperatures.json" default
+}
+
+# beside the rule's 66.0 % (played on another machine): the 6,000-step model and the six-task
+# model itself on the same seeds, played here
+stage_long_default_base() {
+  default_run "$CKPT" "$CAL/temperatures.json" default_base
+}
+
+stage_long_default_shipped() {
+  default_run checkpoints/policy.pt checkpoints/calibration/temperatures.json default_shipped
 }
 
 stage_long_report() {
@@ -598,6 +616,13 @@ stage_long_report() {
     "primary=[ua-calibrated vs greedy]" \
     "secondary=[greedy vs greedy-6000,ua-calibrated vs ua-uncalibrated]" \
     temperatures="$(CAL="$LONG/calibration" winner_temperatures)" out="$RESULTS/long_study.json"
+  # the default-checkpoint runs, paired on their 300 seeds: exploratory, no primary (the rule
+  # itself is the 12,000-step model's mean against 66.0 %; these are reported beside it)
+  local D="$LONG_OUT/default" B="$LONG_OUT/default_base" H="$LONG_OUT/default_shipped"
+  run "$U" study across_policies=true moves_baseline=null \
+    "arms=[greedy-12000=$D:greedy,six-task=$H:greedy,greedy-6000=$B:greedy]" \
+    "primary=[]" "secondary=[greedy-12000 vs six-task,greedy-12000 vs greedy-6000]" \
+    out="$RESULTS/long_default.json"
 }
 
 ALL=(policy calib_demos calibrate sweep online screen calib_rollouts failure_calib study released

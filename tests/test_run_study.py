@@ -439,9 +439,10 @@ def test_the_fifth_study_s_stages_choose_the_final_policy_and_the_registered_see
     o = _args(online)
     assert (o["seed_offset"], o["tasks"]) == ("640", "[PickCube-v1,PushCube-v1]")
     _write(long / "calibration" / "selector.json", {"chosen": {"temperature_mode": "per_head"}})
-    res = stages("long_study", "long_base", "long_default", "long_report")
+    res = stages("long_study", "long_base", "long_default", "long_default_base",
+                 "long_default_shipped", "long_report")  # fmt: skip
     assert res.returncode == 0, res.stderr
-    ev, base, default, rep = commands()
+    ev, base, default, default_base, default_shipped, rep, rep_default = commands()
     e, b, d, r = map(_args, (ev, base, default, rep))
     assert (e["checkpoint"], e["seed_offset"], e["episodes"]) == (f"{long}/policy.pt", "400", "100")
     assert e["temperatures"] == f"{long}/calibration/per_head/temperatures.json"  # the winner's
@@ -455,6 +456,21 @@ def test_the_fifth_study_s_stages_choose_the_final_policy_and_the_registered_see
     assert yaml.safe_load(d["tasks"]) == ["PickCube-v1", "PushCube-v1", "PullCube-v1",
                                           "StackCube-v1", "PlaceSphere-v1", "LiftPegUpright-v1"]  # fmt: skip
     assert "collector.max_keyframes_per_task" not in d
+    assert d["checkpoint"] == f"{long}/policy.pt" and d["out"] == f"{out}/long/default"
+    # beside it, played here on the same seeds and cut: the 6,000-step and the six-task model
+    for cmd, ckpt, folder in ((default_base, str(p["CKPT"]), "default_base"),
+                              (default_shipped, "checkpoints/policy.pt", "default_shipped")):  # fmt: skip
+        a = _args(cmd)
+        assert (a["checkpoint"], a["out"]) == (ckpt, f"{out}/long/{folder}")
+        assert {k: a[k] for k in ("tasks", "seed_offset", "episodes", "collector.max_keyframes",
+                                  "strategies")} == {k: d[k] for k in ("tasks", "seed_offset",
+                                  "episodes", "collector.max_keyframes", "strategies")}  # fmt: skip
+    rd = _args(rep_default)
+    assert rep_default[0] == "study" and rd["out"] == f"{results}/long_default.json"
+    assert rd["primary"] == "[]" and rd["across_policies"] == "true"  # exploratory: no primary
+    assert f"greedy-12000={out}/long/default:greedy" in rd["arms"]
+    assert f"six-task={out}/long/default_shipped:greedy" in rd["arms"]
+    assert f"greedy-6000={out}/long/default_base:greedy" in rd["arms"]
     assert rep[0] == "study" and r["across_policies"] == "true"
     assert r["primary"] == "[ua-calibrated vs greedy]"
     assert r["secondary"] == "[greedy vs greedy-6000,ua-calibrated vs ua-uncalibrated]"
