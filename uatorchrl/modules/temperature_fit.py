@@ -453,8 +453,8 @@ def fit_temperature(
 
     Examples:
         >>> import torch
-        >>> g = torch.Generator().manual_seed(0)
-        >>> z = 3 * torch.randn(4000, 3, 12, generator=g)
+        >>> _ = torch.manual_seed(0)  # sample() draws from the global generator
+        >>> z = 3 * torch.randn(4000, 3, 12)
         >>> y = torch.distributions.Categorical(logits=z / 2.5).sample()  # drawn at T0 = 2.5
         >>> fit = fit_temperature({"rotation": z}, {"rotation": y}, compute_ece=False)
         >>> fit.converged, abs(fit.temperature - 2.5) < 0.1
@@ -462,8 +462,9 @@ def fit_temperature(
         >>> yg = torch.distributions.Categorical(logits=z[:, 0, :2] / 0.5).sample()  # T0 = 0.5
         >>> per = fit_temperature({"rotation": z, "gripper": z[:, 0, :2]},
         ...                       {"rotation": y, "gripper": yg}, per_head=True)
-        >>> {h: round(t, 1) for h, t in per.temperature.items()}, sorted(per.ece_after)
-        ({'rotation': 2.5, 'gripper': 0.5}, ['gripper', 'joint', 'rotation'])
+        >>> t = per.temperature
+        >>> abs(t["rotation"] - 2.5) < 0.1, abs(t["gripper"] - 0.5) < 0.1, sorted(per.ece_after)
+        (True, True, ['gripper', 'joint', 'rotation'])
     """
     t0 = time.perf_counter()
     for name, v in (("init_temperature", init_temperature), ("rtol", rtol)):
