@@ -475,3 +475,20 @@ def test_demos_under_a_variation_say_so_and_do_not_mix(demo_root, env, tmp_path)
     # the nominal split's manifest has no variation key (made before variations existed)
     entry = json.loads((nominal / "manifest.json").read_text())["tasks"][TASK]["splits"][SPLIT]
     assert "variation" not in entry["env"]
+
+
+def test_the_expert_s_plan_of_zero_waypoints_runs_nothing():
+    """The recording solver runs ManiSkill's solutions: a successful mplib plan of zero
+    waypoints must not reach ManiSkill's follow_path (it raises UnboundLocalError on it); any
+    other plan does."""
+    import numpy as np
+
+    from uatorchrl.data.recorder import _recording_solver_class
+
+    cls = _recording_solver_class(recorder=None)
+    solver = cls.__new__(cls)  # no env: a step or any read of the solver's state would raise
+    empty = {"status": "Success", "position": np.zeros((0, 7)), "velocity": np.zeros((0, 7))}
+    assert solver.follow_path(empty) == "reached"
+    assert solver.follow_path(empty, refine_steps=3) == "reached"
+    with pytest.raises(AttributeError):  # a real path goes on to ManiSkill's, which steps
+        solver.follow_path({"position": np.zeros((2, 7)), "velocity": np.zeros((2, 7))})

@@ -142,6 +142,15 @@ def _recording_solver_class(recorder: _Recorder):
                 recorder.planner_failures += 1
             return res
 
+        def follow_path(self, result, refine_steps=0):
+            # mplib can return a successful plan of zero waypoints (the goal within its
+            # resolution of the arm); ManiSkill's follow_path would step zero times and raise
+            # UnboundLocalError (or index the empty path, with refine steps). Nothing to run:
+            # the arm is there, as the keyframe env counts it
+            if len(result["position"]) == 0:
+                return "reached"
+            return super().follow_path(result, refine_steps=refine_steps)
+
         def open_gripper(self, t=6, gripper_state=None):
             recorder.before_gripper()
             out = super().open_gripper(t, gripper_state)
