@@ -7,6 +7,8 @@ executed action, reached TCP pose and rendered cloud), not by outcome alone.
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 import torch
@@ -45,7 +47,11 @@ def test_episodes_are_identical_across_workers_order_and_reruns():
     torch.manual_seed(0)
     actor = VoxelActor.from_config(TINY)
     greedy = make_policy(actor, "greedy")
-    one = run_episodes(TASK, greedy, SEEDS, max_keyframes=2)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        one = run_episodes(TASK, greedy, SEEDS, max_keyframes=2)
+    # the collector keeps the env as built: no InitTracker asked for (torchrl 0.15 would add it)
+    assert not [w for w in caught if "auto_register_policy_transforms" in str(w.message)]
     two = run_episodes(TASK, greedy, SEEDS, workers=2, max_keyframes=2)  # worker processes
     assert len({r["digest"] for r in one}) == len(SEEDS)  # the seeds do differ
     assert _by_seed(two) == _by_seed(one) and _frames(two) == _frames(one)

@@ -472,6 +472,7 @@ def run_branching(
                 total_frames=-1,
                 exploration_type=InteractionType.DETERMINISTIC,
                 weight_updater=FrozenPolicy(),  # no weight-sync scheme in the workers (see there)
+                auto_register_policy_transforms=False,  # no InitTracker (see rollout's collectors)
             )
         except Exception as err:  # a worker's start-up (env build, first forward) raised
             first = str(err).strip().splitlines()[0] if str(err).strip() else ""

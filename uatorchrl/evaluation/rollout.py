@@ -476,6 +476,9 @@ def _make_collector(
         collector = _ray_collector(fns, policy, kw, task=task, seeds=seeds, **ray_kwargs)
         # RayCollector(sync=True) stacks the workers' [1] batches: [W, 1]
         return collector, True, kw["total_frames"]
+    # torchrl 0.14 asks every policy for an InitTracker (0.15 would append one); these envs
+    # need none: keep the env as built, and the warning out of every evaluation's output
+    kw.setdefault("auto_register_policy_transforms", False)
     if workers == 1:
         return Collector(fns[0], policy, **kw), False, kw["total_frames"]
     kw.setdefault("weight_updater", FrozenPolicy())
