@@ -75,7 +75,6 @@ def plot_learning_curve(out: str | os.PathLike, title: str = "") -> Path:
     if "val/loss" in s:
         axes[0].plot(*zip(*s["val/loss"]), "o-", color="#d62728", label="held-out")
     axes[0].set(xlabel="step", ylabel="loss (sum of head CEs)", title="loss")
-    axes[0].legend(frameon=False)
     if "val/translation_error_cm" in s:
         axes[1].plot(*zip(*s["val/translation_error_cm"]), "o-", color="#2ca02c", label="all tasks")
     per_task = sorted(
@@ -84,8 +83,6 @@ def plot_learning_curve(out: str | os.PathLike, title: str = "") -> Path:
     for key in per_task:  # thin, so that a task the mean hides shows
         axes[1].plot(*zip(*s[key]), ".-", lw=0.7, ms=3, label=key.split("/")[1].replace("-v1", ""))
     axes[1].set(xlabel="step", ylabel="cm", title="held-out translation error")
-    if per_task:
-        axes[1].legend(frameon=False, fontsize=6, ncol=2)
     for key, label in [
         ("val/translation_acc", "translation (exact voxel)"),
         ("val/rotation_axis_acc", "rotation (per axis)"),
@@ -95,9 +92,11 @@ def plot_learning_curve(out: str | os.PathLike, title: str = "") -> Path:
         if key in s:
             axes[2].plot(*zip(*s[key]), "o-", label=label, ms=3)
     axes[2].set(xlabel="step", ylabel="accuracy", title="held-out accuracy", ylim=(0, 1.02))
-    axes[2].legend(frameon=False, fontsize=8)
-    for ax in axes:
+    legends = ({}, {"fontsize": 6, "ncol": 2}, {"fontsize": 8})
+    for ax, kw in zip(axes, legends):
         ax.grid(alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:  # a run without held-out episodes has no curves
+            ax.legend(frameon=False, **kw)
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
