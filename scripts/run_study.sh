@@ -641,7 +641,7 @@ main() {
         "tune tune_freeze tuned_study tuned_global tuned_report failure_cv;" \
         "oc_train oc_calibrate oc_choose oc_select oc_study oc_report;" \
         "long_demos long_train long_choose long_select long_study long_base long_default" \
-        "long_report" >&2
+        "long_default_base long_default_shipped long_report" >&2
       exit 2
     fi
   done
