@@ -6,7 +6,9 @@ Each policy is calibrated on the calib demos (``uatorchrl calibrate``, shared T,
 plots) into ``outputs/ten_task/regimes/<name>/shared`` (tracked), the ten-task snapshots also with
 ``per_head=true`` (``.../per_head``); of the fine-tuning snapshots only the chosen one
 (``--chosen``) has per-head temperatures, from its shipped calibration. A folder that already
-holds its ``calibration.json`` is read, not refitted (an interrupted run resumes).
+holds its ``calibration.json`` is read, not refitted (an interrupted run resumes); a policy of
+the earlier ``regimes.json`` whose checkpoint is gone but whose calibration is there is read again
+from it (a fine-tuning run's folder in ``runs/`` is not in a fresh checkout).
 
 Writes ``docs/results/regimes.json`` (key ``policies``, each with the registered studies run
 on it, matched by file hash: checkpoint_sha256, seeds, tasks and comparisons as in the study's
@@ -63,6 +65,32 @@ def _finetune(folder: Path, start: int) -> list[tuple[str, int, str]]:
             found.setdefault(int(ckpt["step"]), folder / "policy.pt")
     return [(f"{folder.name}_step{s}", start + s, str(found[s].relative_to(ROOT)))
             for s in sorted(found)]  # fmt: skip
+
+
+def _gone(old: dict, listed: set[str], out_root: Path) -> list[tuple[str, str, int, str, str]]:
+    """The policies of an earlier ``regimes.json`` whose checkpoint file is gone (a fine-tuning
+    run's snapshot lives in ``runs/``, which a fresh checkout lacks) but whose shared calibration
+    is on disk: ``(run, name, steps, checkpoint, sha256)``, to be read again, not dropped.
+
+    Example:
+        >>> import tempfile
+        >>> out = Path(tempfile.mkdtemp())
+        >>> (out / "ft_step300" / "shared").mkdir(parents=True)
+        >>> _ = (out / "ft_step300" / "shared" / "calibration.json").write_text("[]")
+        >>> old = {"policies": [{"name": "ft_step300", "run": "fine-tune", "training_steps": 6300,
+        ...     "checkpoint": "runs/ft/policy_step300.pt", "checkpoint_sha256": "ab"},
+        ...     {"name": "ft_step900", "run": "fine-tune", "training_steps": 6900,
+        ...     "checkpoint": "runs/ft/policy_step900.pt", "checkpoint_sha256": "cd"}]}
+        >>> _gone(old, set(), out)  # ft_step900 has no calibration left: nothing to read
+        [('fine-tune', 'ft_step300', 6300, 'runs/ft/policy_step300.pt', 'ab')]
+    """
+    return [
+        (p["run"], p["name"], p["training_steps"], p["checkpoint"], p["checkpoint_sha256"])
+        for p in old.get("policies", [])
+        if p["name"] not in listed
+        and not (ROOT / p["checkpoint"]).is_file()
+        and (out_root / p["name"] / "shared" / "calibration.json").is_file()
+    ]
 
 
 def _calibrated(name: str, checkpoint: str, per_head: bool, out_root: Path) -> Path:
@@ -127,12 +155,19 @@ def main() -> None:
     todo = [("ten-task run", *b) for b in BASE if (ROOT / b[2]).is_file()]
     for folder in a.finetune:
         todo += [("fine-tune", *f) for f in _finetune(ROOT / folder, a.finetune_from)]
+    results = ROOT / a.results
+    doc = json.loads(results.read_text()) if results.is_file() else {}
+    todo = [(*t, None) for t in todo]
+    todo += _gone(doc, {t[1] for t in todo}, ROOT / a.out)  # read from their calibration
+    todo.sort(key=lambda t: (t[0] == "fine-tune", t[2]))
     chosen = ROOT / a.chosen / "policy.pt"
     chosen_sha = sha256_file(chosen) if chosen.is_file() else None
     policies = []
-    for run, name, steps, ckpt in todo:
+    for run, name, steps, ckpt, sha in todo:
         shared = _calibrated(name, ckpt, False, ROOT / a.out)
-        sha = sha256_file(ROOT / ckpt)
+        sha = sha or sha256_file(ROOT / ckpt)
+        if sha == chosen_sha:  # the shipped copy outlives the run folder it came from
+            ckpt = str(chosen.relative_to(ROOT))
         done = (ROOT / a.out / name / "per_head" / "calibration.json").is_file()
         if run != "fine-tune" and (done or not a.shared_only):
             heads = _calibrated(name, ckpt, True, ROOT / a.out)
@@ -152,8 +187,6 @@ def main() -> None:
         c = summary["tasks_above"]
         print(f"{name}: median T {summary['median_temperature']:.3f}, T > {c['threshold']} on "
               f"{c['count']} of {c['of']} study tasks")  # fmt: skip
-    results = ROOT / a.results
-    doc = json.loads(results.read_text()) if results.is_file() else {}
     doc.update({"study_tasks": STUDY_TASKS, "policies": policies, "machine": machine_summary()})
     results.write_text(json.dumps(doc, indent=1) + "\n")
     results.with_suffix(".md").write_text(_table(policies) + "\n")

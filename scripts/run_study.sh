@@ -58,6 +58,9 @@
 #   long_demos       the ten-task run's 80 train demos per task again, from its demo manifest
 #   long_train       the ten-task run extended from step 6,000 by a warm restart to LONG_STEPS
 #                    (default 12000) in LONG_RUN (default runs/ten_task_long), a snapshot at 9,000
+#   long_keep        the run's state (checkpoint, logs, snapshots) -> LONG_KEEP (default
+#                    checkpoints/ten_task_long/run_state), to commit: long_train resumes from it
+#                    in a checkout without the run folder
 #   long_choose      the finished run's policy and 9,000-step snapshot -> LONG (default
 #                    checkpoints/ten_task_long), its calibration (shared, per head)
 #   long_select      the selector: offline sweep, online check on calib seeds 1,000,640-659
@@ -544,13 +547,42 @@ short={t: n for t, n in short.items() if n < 80}
 assert not short, f'train demos per task {short}, the run had 80: run long_demos first'" \
     "${DEMOS:-data/demos}/manifest.json" "$MANIFEST"
   if [ ! -f "$LONG_RUN/checkpoint.pt" ]; then
+    # a fresh checkout has no runs/: it resumes from the state long_keep committed, if any
+    [ ! -f "$LONG_KEEP/checkpoint.pt" ] || from=$LONG_KEEP
     mkdir -p "$LONG_RUN"
     cp "$from/checkpoint.pt" "$LONG_RUN/checkpoint.pt"
     [ ! -d "$from/logs" ] || cp -r "$from/logs" "$LONG_RUN/logs"
+    [ "$from" != "$LONG_KEEP" ] || find "$LONG_KEEP" -maxdepth 1 -name 'policy_step*.pt' \
+      -exec cp {} "$LONG_RUN/" \;
   fi
   run "$U" train resume=true steps="$LONG_STEPS" lr=5e-4 lr_schedule=cosine warmup=200 \
     augment=true bf16=false "snapshots=[$(py "print(9000 / int('$LONG_STEPS'))")]" val_every=250 \
     checkpoint_every=50 threads=2 progress=false out="$LONG_RUN"
+}
+
+# Where git keeps the run's state (runs/ is ignored): see long_keep.
+LONG_KEEP=${LONG_KEEP:-checkpoints/ten_task_long/run_state}
+
+# The run's state (checkpoint, logs, snapshots) copied where git tracks it, to be committed: a
+# session's checkout may be made afresh from the repository, and runs/ is not in it. long_train
+# resumes from this copy when its run folder has no checkpoint. The copy is safe while training
+# runs: the trainer replaces checkpoint.pt atomically.
+stage_long_keep() {
+  if [ ! -f "$LONG_RUN/checkpoint.pt" ]; then
+    echo "long_keep: no $LONG_RUN/checkpoint.pt: run long_train first" >&2
+    exit 2
+  fi
+  mkdir -p "$LONG_KEEP"
+  cp "$LONG_RUN/checkpoint.pt" "$LONG_KEEP/.checkpoint.pt.tmp"
+  mv "$LONG_KEEP/.checkpoint.pt.tmp" "$LONG_KEEP/checkpoint.pt"
+  if [ -d "$LONG_RUN/logs" ]; then
+    rm -rf "$LONG_KEEP/logs"
+    cp -r "$LONG_RUN/logs" "$LONG_KEEP/logs"
+  fi
+  find "$LONG_RUN" -maxdepth 1 -name 'policy_step*.pt' -exec cp {} "$LONG_KEEP/" \;
+  py "import sys, torch
+print('long_keep: step', torch.load(sys.argv[1], map_location='cpu', weights_only=False)['step'],
+      'in', sys.argv[2], '(commit it)')" "$LONG_KEEP/checkpoint.pt" "$LONG_KEEP" >&2
 }
 
 LONG=${LONG:-checkpoints/ten_task_long}
@@ -640,7 +672,7 @@ main() {
         "var_calib_demos var_calibrate var_sweep var_online var_study var_report;" \
         "tune tune_freeze tuned_study tuned_global tuned_report failure_cv;" \
         "oc_train oc_calibrate oc_choose oc_select oc_study oc_report;" \
-        "long_demos long_train long_choose long_select long_study long_base long_default" \
+        "long_demos long_train long_keep long_choose long_select long_study long_base long_default" \
         "long_default_base long_default_shipped long_report" >&2
       exit 2
     fi

@@ -109,3 +109,16 @@ def test_studies_are_matched_to_the_policy_by_its_file_s_hash(tmp_path: Path) ->
     (tmp_path / "other.json").write_text(json.dumps({"checkpoint_sha256": sha}))
     with pytest.raises(ConfigError, match="no seeds, tasks, comparisons"):
         studies_of(sha, [tmp_path / "other.json"])
+
+
+def test_the_regimes_script_keeps_a_policy_whose_run_folder_is_gone() -> None:
+    """``scripts/regimes.py``'s doctests: a fine-tune snapshot whose file went with its run
+    folder is read again from its calibration, one without a calibration is not."""
+    import doctest
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("regimes_script", ROOT / "scripts" / "regimes.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    result = doctest.testmod(module)
+    assert result.attempted >= 1 and result.failed == 0, result

@@ -407,6 +407,44 @@ def test_the_fifth_study_extends_the_ten_task_run_on_its_own_demos(study, tmp_pa
     assert (long_run / "checkpoint.pt").read_bytes() == b"step 6050"
 
 
+def test_the_fifth_study_s_run_state_is_kept_for_git_and_resumed_in_a_fresh_checkout(
+    study, tmp_path
+):
+    run, commands, p = study
+    long_run, keep, demos = tmp_path / "long", tmp_path / "keep", tmp_path / "demos"
+    env = {"LONG_RUN": str(long_run), "LONG_KEEP": str(keep), "DEMOS": str(demos)}
+    res = run("long_keep", **env)
+    assert res.returncode == 2 and "run long_train first" in res.stderr and not keep.exists()
+    long_run.mkdir()
+    torch.save({"step": 7150}, long_run / "checkpoint.pt")
+    (long_run / "logs" / "scalars").mkdir(parents=True)
+    (long_run / "logs" / "scalars" / "loss.csv").write_text("7150,6.9\n")
+    (long_run / "policy_step9000.pt").write_text("snapshot")
+    (long_run / "policy.pt").write_text("not a snapshot")
+    res = run("long_keep", **env)
+    assert res.returncode == 0 and "step 7150" in res.stderr, res.stderr
+    assert torch.load(keep / "checkpoint.pt")["step"] == 7150
+    assert (keep / "logs" / "scalars" / "loss.csv").read_text() == "7150,6.9\n"
+    assert sorted(f.name for f in keep.iterdir()) == ["checkpoint.pt", "logs",
+                                                      "policy_step9000.pt"]  # fmt: skip
+    # a checkout made afresh: no run folder; training resumes from the kept state, not step 6,000
+    p["CKPT"].parent.mkdir(parents=True)
+    (p["CKPT"].parent / "checkpoint.pt").write_bytes(b"step 6000")
+    want = json.loads((ROOT / "checkpoints/ten_task/demos_manifest.json").read_text())["tasks"]
+    _write(demos / "manifest.json",
+           {"tasks": {t: {"splits": {"train": {"summary": {"kept": 80}}}} for t in want}})  # fmt: skip
+    for f in sorted(long_run.rglob("*"), reverse=True):
+        f.unlink() if f.is_file() else f.rmdir()
+    long_run.rmdir()
+    res = run("long_train", **env)
+    assert res.returncode == 0, res.stderr
+    (train,) = commands()
+    assert train[0] == "train" and _args(train)["resume"] == "true"
+    assert torch.load(long_run / "checkpoint.pt")["step"] == 7150
+    assert (long_run / "logs" / "scalars" / "loss.csv").is_file()
+    assert (long_run / "policy_step9000.pt").read_text() == "snapshot"
+
+
 def test_the_fifth_study_s_stages_choose_the_final_policy_and_the_registered_seeds(study):
     run, commands, p = study
     out, results = p["OUT"], p["RESULTS"]
