@@ -529,8 +529,17 @@ LONG_STEPS=${LONG_STEPS:-12000}
 
 stage_long_demos() {
   # the seeds of the ten-task run's manifest (a seed it skipped is not tried again); the
-  # episodes already in data/demos are kept
-  run "$U" demos "tasks=[all]" split=train episodes=80 reference_manifest="$MANIFEST" progress=false
+  # episodes already in data/demos are kept. Two processes on disjoint tasks (the manifest is
+  # written under a lock), split so that each records about half (~50 min on one core, 2026-12-24)
+  local pids=() rc=0 p g
+  for g in "[StackPyramid-v1,PlugCharger-v1,LiftPegUpright-v1,PickCube-v1,PullCube-v1]" \
+    "[PegInsertionSide-v1,PullCubeTool-v1,StackCube-v1,PlaceSphere-v1,PushCube-v1]"; do
+    run "$U" demos "tasks=$g" split=train episodes=80 reference_manifest="$MANIFEST" \
+      progress=false &
+    pids+=($!)
+  done
+  for p in "${pids[@]}"; do wait "$p" || rc=$?; done
+  return "$rc"
 }
 
 stage_long_train() {

@@ -369,17 +369,20 @@ def test_the_fifth_study_extends_the_ten_task_run_on_its_own_demos(study, tmp_pa
     run, commands, p = study
     res = run("long_demos")
     assert res.returncode == 0, res.stderr
-    (demos_cmd,) = commands()
-    a = _args(demos_cmd)
-    assert demos_cmd[0] == "demos" and (a["split"], a["episodes"], a["tasks"]) == (
-        "train", "80", "[all]")  # fmt: skip
-    assert a["reference_manifest"] == "checkpoints/ten_task/demos_manifest.json"
+    want = json.loads((ROOT / "checkpoints/ten_task/demos_manifest.json").read_text())["tasks"]
+    # two processes on disjoint tasks, every task of the run's manifest once
+    groups = []
+    for demos_cmd in commands():
+        a = _args(demos_cmd)
+        assert demos_cmd[0] == "demos" and (a["split"], a["episodes"]) == ("train", "80")
+        assert a["reference_manifest"] == "checkpoints/ten_task/demos_manifest.json"
+        groups.append(yaml.safe_load(a["tasks"]))
+    assert len(groups) == 2 and sorted(groups[0] + groups[1]) == sorted(want)
     # the training state is the ten-task run's final one, with its logs
     p["CKPT"].parent.mkdir(parents=True)
     (p["CKPT"].parent / "checkpoint.pt").write_bytes(b"step 6000")
     (p["CKPT"].parent / "logs").mkdir()
     (p["CKPT"].parent / "logs" / "scalars.csv").write_text("step,loss\n")
-    want = json.loads((ROOT / "checkpoints/ten_task/demos_manifest.json").read_text())["tasks"]
     demos, long_run = tmp_path / "demos", tmp_path / "long"
 
     def long_train(counts: dict[str, int]) -> subprocess.CompletedProcess:
