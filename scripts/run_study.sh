@@ -588,7 +588,9 @@ stage_long_keep() {
     rm -rf "$LONG_KEEP/logs"
     cp -r "$LONG_RUN/logs" "$LONG_KEEP/logs"
   fi
-  find "$LONG_RUN" -maxdepth 1 -name 'policy_step*.pt' -exec cp {} "$LONG_KEEP/" \;
+  # not the restart's export of its starting point: that is $CKPT (step $STEPS)
+  find "$LONG_RUN" -maxdepth 1 -name 'policy_step*.pt' ! -name "policy_step$STEPS.pt" \
+    -exec cp {} "$LONG_KEEP/" \;
   py "import sys, torch
 print('long_keep: step', torch.load(sys.argv[1], map_location='cpu', weights_only=False)['step'],
       'in', sys.argv[2], '(commit it)')" "$LONG_KEEP/checkpoint.pt" "$LONG_KEEP" >&2

@@ -423,6 +423,7 @@ def test_the_fifth_study_s_run_state_is_kept_for_git_and_resumed_in_a_fresh_chec
     (long_run / "logs" / "scalars").mkdir(parents=True)
     (long_run / "logs" / "scalars" / "loss.csv").write_text("7150,6.9\n")
     (long_run / "policy_step9000.pt").write_text("snapshot")
+    (long_run / "policy_step6000.pt").write_text("the restart's export of the 6,000-step model")
     (long_run / "policy.pt").write_text("not a snapshot")
     res = run("long_keep", **env)
     assert res.returncode == 0 and "step 7150" in res.stderr, res.stderr
