@@ -8,7 +8,9 @@ successes on seeds 2,000,000-049 are its model card's table (its own study, ever
 keyframes). ``OVERCONFIDENT_SUCCESS``: the over-confident fine-tune's greedy success per task,
 from the fourth study's greedy arm (``outputs/ten_task/overconfident/study``, test seeds
 2,000,400-499; a task whose arm is unfinished is listed as such), beside the 6,000-step model's
-greedy on the same seeds (``outputs/ten_task/long/base``).
+greedy on the same seeds (``outputs/ten_task/long/base``). :func:`long_block`: the fifth study's
+12,000-step model the same way, and the default-checkpoint rule's table and verdict (a block of
+the card once that study's runs exist).
 
 Usage::
 
@@ -32,6 +34,12 @@ SCREEN = Path("outputs/ten_task/screen/episodes.jsonl")
 OC_STUDY = Path("outputs/ten_task/overconfident/study/episodes.jsonl")
 OC_BASE = Path("outputs/ten_task/long/base/episodes.jsonl")  # the 6,000-step model's greedy
 OC_FIRST, OC_SEEDS = 2_000_400, 100  # the fourth study's test seeds
+LONG_STUDY = Path("outputs/ten_task/long/study/episodes.jsonl")  # the fifth study's arms
+DEFAULT_RUNS = {  # greedy on the six-task model's test seeds, every task cut at 10 keyframes
+    "12,000 steps": Path("outputs/ten_task/long/default/episodes.jsonl"),
+    "6,000 steps": Path("outputs/ten_task/long/default_base/episodes.jsonl"),
+    "the six-task model, played here": Path("outputs/ten_task/long/default_shipped/episodes.jsonl"),
+}
 CARD = Path("docs/model-card.md")
 SEEDS = 150
 # the shipped six-task model's study: test seeds 2,000,000-049, read from its own card section
@@ -216,23 +224,26 @@ issue allowed "at least eight tasks, saying why": the grid (next section)."""
             "OVERCONFIDENT_SUCCESS": overconfident_block()}  # fmt: skip
 
 
-def overconfident_block() -> str:
-    """The over-confident fine-tune's greedy success per task on the fourth study's seeds, beside
-    the ten-task model it was fine-tuned from on the same seeds (the fifth study's base arm)."""
-    oc = _greedy(OC_STUDY) if OC_STUDY.parent.is_dir() else {}
-    base = _greedy(OC_BASE) if OC_BASE.parent.is_dir() else {}
+def _beside(
+    study: Path, base: Path, base_label: str, tasks, first: int, seeds: int
+) -> tuple[str, dict]:
+    """Per task: a study's greedy success on ``seeds`` test seeds from ``first`` (Wilson 95 %),
+    beside the greedy of ``base`` on the same seeds, and the equal-weight means of the tasks
+    done. A task whose arm is unfinished is listed as such. Returns (table, done rows)."""
+    got = _greedy(study) if study.parent.is_dir() else {}
+    ref_got = _greedy(base) if base.parent.is_dir() else {}
     lines = [
-        f"| task | greedy success, {OC_SEEDS} test seeds | Wilson 95 % | the ten-task model, the "
-        "same seeds | mean keyframes | planning failures (keyframes) |",
+        f"| task | greedy success, {seeds} test seeds | Wilson 95 % | {base_label} | mean "
+        "keyframes | planning failures (keyframes) |",
         "|---|---:|---|---:|---:|---:|",
     ]
     done = {}
-    for t in CUTS:
-        rows = [r for r in oc.get(t, []) if OC_FIRST <= r["seed"] < OC_FIRST + OC_SEEDS]
-        ref = [r for r in base.get(t, []) if OC_FIRST <= r["seed"] < OC_FIRST + OC_SEEDS]
-        ref_cell = f"{100 * _rate(ref):.1f} %" if len(ref) == OC_SEEDS else "(not run yet)"
-        if len(rows) < OC_SEEDS:
-            lines.append(f"| {t} | (the study's greedy arm: {len(rows)} of {OC_SEEDS} so far) | "
+    for t in tasks:
+        rows = [r for r in got.get(t, []) if first <= r["seed"] < first + seeds]
+        ref = [r for r in ref_got.get(t, []) if first <= r["seed"] < first + seeds]
+        ref_cell = f"{100 * _rate(ref):.1f} %" if len(ref) == seeds else "(not run yet)"
+        if len(rows) < seeds:
+            lines.append(f"| {t} | (the study's greedy arm: {len(rows)} of {seeds} so far) | "
                          f"| {ref_cell} | | |")  # fmt: skip
             continue
         done[t] = (rows, ref)
@@ -245,12 +256,19 @@ def overconfident_block() -> str:
         )
     if done:
         mean = [_mean({t: rows for t, (rows, _) in done.items()}, list(done))]
-        if all(len(ref) == OC_SEEDS for _, ref in done.values()):
+        if all(len(ref) == seeds for _, ref in done.values()):
             mean.append(_mean({t: ref for t, (_, ref) in done.items()}, list(done)))
         cells = [f"{m:.1f} % ± {se:.1f}" for m, se in mean] + ["—"]
         lines.append(f"| **mean of the {len(done)} (equal weight)** | **{cells[0]}** | | "
                      f"{cells[1]} | | |")  # fmt: skip
-    table = "\n".join(lines)
+    return "\n".join(lines), done
+
+
+def overconfident_block() -> str:
+    """The over-confident fine-tune's greedy success per task on the fourth study's seeds, beside
+    the ten-task model it was fine-tuned from on the same seeds (the fifth study's base arm)."""
+    table, _ = _beside(OC_STUDY, OC_BASE, "the ten-task model, the same seeds", CUTS, OC_FIRST,
+                       OC_SEEDS)  # fmt: skip
     return f"""**Greedy success per task** (the fourth study's greedy arm, `bash scripts/run_study.sh
 oc_study`: test seeds 2,000,400-2,000,499, each task cut at twice its longest expert demo, 2
 workers, the AMD EPYC 2-core VM of 2026-12-24). Wilson 95 % score intervals; the mean weighs
@@ -260,6 +278,65 @@ study's arm); the paired difference, +10.8 points [+6.8, +14.8], is in
 `docs/results/overconfident_vs_base.json` ([the study page](studies/overconfident.md)).
 
 {table}"""
+
+
+def long_block() -> str:
+    """The 12,000-step model's greedy success per task on the fifth study's seeds (beside the
+    6,000-step model's), and the default-checkpoint rule: its greedy on the six-task model's six
+    tasks and seeds against that model's recorded 66.0 % (and beside it, both played here)."""
+    table, _ = _beside(LONG_STUDY, OC_BASE, "the 6,000-step model, the same seeds", CUTS,
+                       OC_FIRST, OC_SEEDS)  # fmt: skip
+    shipped = shipped_successes(CARD.read_text())
+    runs = {k: _greedy(p) if p.parent.is_dir() else {} for k, p in DEFAULT_RUNS.items()}
+    lines = ["| task | " + " | ".join(runs) + " | the six-task model's record |",
+             "|---|" + "---:|" * (len(runs) + 1)]  # fmt: skip
+    complete = {k: True for k in runs}
+    for t in shipped:
+        cells = []
+        for k, g in runs.items():
+            rows = [r for r in g.get(t, []) if r["seed"] < 2_000_000 + SHIPPED_SEEDS]
+            if len(rows) < SHIPPED_SEEDS:
+                complete[k] = False
+                cells.append(f"({len(rows)} of {SHIPPED_SEEDS} so far)")
+            else:
+                cells.append(f"{sum(bool(r['success']) for r in rows)}/{SHIPPED_SEEDS}")
+        lines.append(f"| {t} | " + " | ".join(cells) + f" | {shipped[t]}/{SHIPPED_SEEDS} |")
+    ps = [v / SHIPPED_SEEDS for v in shipped.values()]
+    record = (100 * sum(ps) / len(ps),
+              100 * math.sqrt(sum(p * (1 - p) / SHIPPED_SEEDS for p in ps)) / len(ps))  # fmt: skip
+    means = {
+        k: _mean({t: [r for r in g[t] if r["seed"] < 2_000_000 + SHIPPED_SEEDS] for t in shipped},
+                 list(shipped)) if complete[k] else None
+        for k, g in runs.items()
+    }  # fmt: skip
+    cells = [("—" if m is None else f"{m[0]:.1f} % ± {m[1]:.1f}") for m in means.values()]
+    lines.append("| **mean of the six (equal weight)** | **" + "** | **".join(cells) +
+                 f"** | **{record[0]:.1f} % ± {record[1]:.1f}** |")  # fmt: skip
+    rule = means["12,000 steps"]
+    if rule is None:
+        verdict = "The rule is decided once the 12,000-step model's run is complete."
+    elif rule[0] >= record[0] - 1e-9:  # both are counts of 300: reaching means >= 198
+        verdict = (f"**It reaches the record** ({rule[0]:.1f} % against {record[0]:.1f} %): by the "
+                   "registered rule it becomes `checkpoints/policy.pt`.")  # fmt: skip
+    else:
+        verdict = (f"**It falls short of the record by {record[0] - rule[0]:.1f} points** "
+                   f"({rule[0]:.1f} % against {record[0]:.1f} %): by the registered rule the "
+                   "default stays the six-task model.")  # fmt: skip
+    return f"""**Greedy success per task** (the fifth study's greedy arm, `bash scripts/run_study.sh
+long_study`: test seeds 2,000,400-2,000,499, each task cut at twice its longest expert demo, 2
+workers, the AMD EPYC 2-core VM). Wilson 95 % score intervals; the mean weighs tasks equally (±
+`sqrt(sum p(1-p)/n) / tasks`). Beside it, the 6,000-step model it was extended from, greedy on
+the same seeds (`long_base`); the paired comparisons are in `docs/results/long_study.json`.
+
+{table}
+
+**The default checkpoint** (the plan's rule: greedy on the six-task model's six tasks and its
+test seeds 2,000,000-2,000,049, every task cut at 10 keyframes, `long_default`, against that
+model's recorded 66.0 %; beside it, the 6,000-step model and the six-task model played on the
+same machine, `long_default_base` and `long_default_shipped`; successes of 50 seeds per task,
+paired in `docs/results/long_default.json`). {verdict}
+
+{chr(10).join(lines)}"""
 
 
 def main() -> None:
