@@ -56,6 +56,7 @@ def study(tmp_path):
         "RESULTS": tmp_path / "results",
         "OC": tmp_path / "oc",
         "OC_RUN": tmp_path / "oc_run",
+        "LONG_KEEP": tmp_path / "run_state",  # not the repository's committed one
     }
     log = tmp_path / "commands.jsonl"
     env = {**os.environ, **{k: str(v) for k, v in paths.items()}, "STAND_IN_LOG": str(log)}
