@@ -19,17 +19,9 @@ MANIFEST=checkpoints/ten_task/demos_manifest.json
 LOGS=${LOGS:-runs/ten_task_logs}
 mkdir -p "$LOGS"
 
-# Record times per kept episode (docs/model-card.md) balanced over two processes.
-A="[PegInsertionSide-v1,StackPyramid-v1,PickCube-v1,PushCube-v1,PullCube-v1]"
-B="[PlugCharger-v1,LiftPegUpright-v1,PlaceSphere-v1,StackCube-v1,PullCubeTool-v1]"
-pids=()
-for part in A B; do
-  tasks=${!part}
-  nice -n "$NICE" "$BIN/uatorchrl" demos "tasks=$tasks" split=train episodes=80 \
-    reference_manifest="$MANIFEST" progress=false >>"$LOGS/demos_$part.log" 2>&1 &
-  pids+=($!)
-done
-for pid in "${pids[@]}"; do wait "$pid"; done  # a failed generation stops the script here
+# The demos the run trained on, in two processes on disjoint tasks (run_study.sh's long_demos:
+# the same reference manifest, the split balanced by per-task recording times).
+NICE=$NICE bash scripts/run_study.sh long_demos >>"$LOGS/demos.log" 2>&1
 
 mkdir -p runs/ten_task
 if [ ! -f runs/ten_task/checkpoint.pt ]; then

@@ -31,6 +31,8 @@ def test_policy_runs_an_episode_through_a_collector():
         frames_per_batch=2,
         total_frames=2,
         exploration_type=InteractionType.DETERMINISTIC,
+        # the policy reads no "is_init" key: no InitTracker (and no FutureWarning about it)
+        auto_register_policy_transforms=False,
     )
     try:
         batch = next(iter(collector))
