@@ -15,7 +15,6 @@ cd "$(dirname "$0")/.."
 BIN=.venv/bin
 TRAIN_MINUTES=${TRAIN_MINUTES:-60}
 NICE=${NICE:-19}
-MANIFEST=checkpoints/ten_task/demos_manifest.json
 LOGS=${LOGS:-runs/ten_task_logs}
 mkdir -p "$LOGS"
 
