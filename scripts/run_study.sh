@@ -58,6 +58,8 @@
 #   long_demos       the ten-task run's 80 train demos per task again, from its demo manifest
 #   long_train       the ten-task run extended from step 6,000 by a warm restart to LONG_STEPS
 #                    (default 12000) in LONG_RUN (default runs/ten_task_long), a snapshot at 9,000
+#   long_record      (run by long_train) which train demos this regeneration holds, against the
+#                    reference manifest -> LONG_RUN/demo_regenerations.jsonl
 #   long_keep        the run's state (checkpoint, logs, snapshots) -> LONG_KEEP (default
 #                    checkpoints/ten_task_long/run_state), to commit: long_train resumes from it
 #                    in a checkout without the run folder
@@ -563,10 +565,49 @@ assert not short, f'train demos per task {short}, the run had 80: run long_demos
     [ ! -d "$from/logs" ] || cp -r "$from/logs" "$LONG_RUN/logs"
     [ "$from" != "$LONG_KEEP" ] || find "$LONG_KEEP" -maxdepth 1 -name 'policy_step*.pt' \
       -exec cp {} "$LONG_RUN/" \;
+    [ "$from" != "$LONG_KEEP" ] || [ ! -f "$LONG_KEEP/demo_regenerations.jsonl" ] ||
+      cp "$LONG_KEEP/demo_regenerations.jsonl" "$LONG_RUN/"
   fi
+  stage_long_record
   run "$U" train resume=true steps="$LONG_STEPS" lr=5e-4 lr_schedule=cosine warmup=200 \
     augment=true bf16=false "snapshots=[$(py "print(9000 / int('$LONG_STEPS'))")]" val_every=250 \
     checkpoint_every=50 threads=2 progress=false out="$LONG_RUN"
+}
+
+# Which train demos each stretch of the run saw: long_demos makes them again in every fresh
+# checkout, and the expert's outcome can differ between machines (on the AMD EPYC VMs of
+# 2026-12-24/25 every remaking lost the same 5 of the reference's 800 seeds to expert failures,
+# PlaceSphere-v1 1, 65, 144, 147 and StackPyramid-v1 41, and kept the next seeds instead). One
+# line per regeneration in the run's demo_regenerations.jsonl (kept with its state by
+# long_keep): the run's step when it was recorded and the kept seeds that differ from the
+# reference manifest's.
+stage_long_record() {
+  py "import datetime, hashlib, json, sys, torch
+demos, ref, out, ckpt = sys.argv[1:]
+kept = {t: v['splits']['train']['kept'] for t, v in sorted(json.load(open(demos))['tasks'].items())
+        if 'train' in v['splits']}
+want = json.load(open(ref))['tasks']
+fp = hashlib.sha256(json.dumps(kept, sort_keys=True).encode()).hexdigest()
+try:
+    lines = [json.loads(x) for x in open(out) if x.strip()]
+except FileNotFoundError:
+    lines = []
+if lines and lines[-1]['fingerprint'] == fp:
+    sys.exit(0)  # the same regeneration (a restart within a session)
+diff = {}
+for t, w in sorted(want.items()):
+    here, there = set(kept.get(t, {})), set(w['splits']['train']['kept'])
+    if here != there:
+        diff[t] = {'here_only': sorted(here - there, key=int),
+                   'reference_only': sorted(there - here, key=int)}
+line = {'recorded_at': datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds'),
+        'run_step': torch.load(ckpt, map_location='cpu', weights_only=False)['step'],
+        'episodes': sum(len(v) for v in kept.values()), 'differs_from_reference': diff,
+        'fingerprint': fp}
+open(out, 'a').write(json.dumps(line) + chr(10))
+print('long_record:', len(diff), 'tasks differ from the reference demos', diff, file=sys.stderr)" \
+    "${DEMOS:-data/demos}/manifest.json" "$MANIFEST" "$LONG_RUN/demo_regenerations.jsonl" \
+    "$LONG_RUN/checkpoint.pt"
 }
 
 # Where git keeps the run's state (runs/ is ignored): see long_keep.
@@ -588,6 +629,8 @@ stage_long_keep() {
     rm -rf "$LONG_KEEP/logs"
     cp -r "$LONG_RUN/logs" "$LONG_KEEP/logs"
   fi
+  [ ! -f "$LONG_RUN/demo_regenerations.jsonl" ] ||
+    cp "$LONG_RUN/demo_regenerations.jsonl" "$LONG_KEEP/demo_regenerations.jsonl"
   # not the restart's export of its starting point: that is $CKPT (step $STEPS)
   find "$LONG_RUN" -maxdepth 1 -name 'policy_step*.pt' ! -name "policy_step$STEPS.pt" \
     -exec cp {} "$LONG_KEEP/" \;
@@ -683,7 +726,7 @@ main() {
         "var_calib_demos var_calibrate var_sweep var_online var_study var_report;" \
         "tune tune_freeze tuned_study tuned_global tuned_report failure_cv;" \
         "oc_train oc_calibrate oc_choose oc_select oc_study oc_report;" \
-        "long_demos long_train long_keep long_choose long_select long_study long_base long_default" \
+        "long_demos long_train long_record long_keep long_choose long_select long_study long_base long_default" \
         "long_default_base long_default_shipped long_report" >&2
       exit 2
     fi

@@ -366,6 +366,27 @@ def test_the_fourth_study_s_stages_choose_the_registered_snapshot_and_seeds(stud
     assert r["secondary"] == "[ua-calibrated vs greedy]"
 
 
+def _train_demos(
+    path: Path, counts: dict[str, int], swap: dict[str, tuple[str, str]] | None = None
+) -> None:
+    """A demo manifest holding the first ``counts[t]`` train seeds the run's reference manifest
+    kept for each task, with ``swap[t] = (old, new)``: seed old lost, seed new kept in its place."""
+    ref = json.loads((ROOT / "checkpoints/ten_task/demos_manifest.json").read_text())["tasks"]
+    tasks = {}
+    for t, n in counts.items():
+        kept = dict(list(ref[t]["splits"]["train"]["kept"].items())[:n])
+        if t in (swap or {}):
+            kept[swap[t][1]] = kept.pop(swap[t][0])
+        tasks[t] = {"splits": {"train": {"summary": {"kept": n}, "kept": kept}}}
+    _write(path, {"tasks": tasks})
+
+
+def _regenerations(run_folder: Path) -> list[dict]:
+    return [
+        json.loads(x) for x in (run_folder / "demo_regenerations.jsonl").read_text().splitlines()
+    ]
+
+
 def test_the_fifth_study_extends_the_ten_task_run_on_its_own_demos(study, tmp_path):
     run, commands, p = study
     res = run("long_demos")
@@ -381,15 +402,13 @@ def test_the_fifth_study_extends_the_ten_task_run_on_its_own_demos(study, tmp_pa
     assert len(groups) == 2 and sorted(groups[0] + groups[1]) == sorted(want)
     # the training state is the ten-task run's final one, with its logs
     p["CKPT"].parent.mkdir(parents=True)
-    (p["CKPT"].parent / "checkpoint.pt").write_bytes(b"step 6000")
+    torch.save({"step": 6000}, p["CKPT"].parent / "checkpoint.pt")
     (p["CKPT"].parent / "logs").mkdir()
     (p["CKPT"].parent / "logs" / "scalars.csv").write_text("step,loss\n")
     demos, long_run = tmp_path / "demos", tmp_path / "long"
 
-    def long_train(counts: dict[str, int]) -> subprocess.CompletedProcess:
-        _write(demos / "manifest.json",
-               {"tasks": {t: {"splits": {"train": {"summary": {"kept": n}}}}
-                          for t, n in counts.items()}})  # fmt: skip
+    def long_train(counts: dict[str, int], swap=None) -> subprocess.CompletedProcess:
+        _train_demos(demos / "manifest.json", counts, swap)
         return run("long_train", DEMOS=str(demos), LONG_RUN=str(long_run))
 
     res = long_train({t: 80 for t in want} | {"PullCube-v1": 11})  # what the fine-tune left
@@ -403,12 +422,25 @@ def test_the_fifth_study_extends_the_ten_task_run_on_its_own_demos(study, tmp_pa
     assert (a["steps"], a["lr"], a["lr_schedule"], a["warmup"], a["augment"]) == (
         "12000", "5e-4", "cosine", "200", "true")  # fmt: skip
     assert [round(f * 12000) for f in yaml.safe_load(a["snapshots"])] == [9000]
-    assert (long_run / "checkpoint.pt").read_bytes() == b"step 6000"
+    assert torch.load(long_run / "checkpoint.pt")["step"] == 6000
     assert (long_run / "logs" / "scalars.csv").is_file()
-    # a rerun resumes the run's own state: the copy is not made again
-    (long_run / "checkpoint.pt").write_bytes(b"step 6050")
+    # which demos the run trains on from here: the reference's own
+    ((line,),) = [_regenerations(long_run)]
+    assert (line["run_step"], line["episodes"], line["differs_from_reference"]) == (6000, 800, {})
+    # a rerun resumes the run's own state: the copy is not made again, and the same demos are
+    # not recorded twice
+    torch.save({"step": 6050}, long_run / "checkpoint.pt")
     assert long_train({t: 80 for t in want}).returncode == 0
-    assert (long_run / "checkpoint.pt").read_bytes() == b"step 6050"
+    assert torch.load(long_run / "checkpoint.pt")["step"] == 6050
+    assert len(_regenerations(long_run)) == 1
+    # demos made again, one seed lost to the expert and the next one kept in its place
+    seeds = list(want["PlaceSphere-v1"]["splits"]["train"]["kept"])
+    res = long_train({t: 80 for t in want}, {"PlaceSphere-v1": (seeds[3], "9999")})
+    assert res.returncode == 0, res.stderr
+    first, second = _regenerations(long_run)
+    assert second["run_step"] == 6050 and second["fingerprint"] != first["fingerprint"]
+    assert second["differs_from_reference"] == {
+        "PlaceSphere-v1": {"here_only": ["9999"], "reference_only": [seeds[3]]}}  # fmt: skip
 
 
 def test_the_fifth_study_s_run_state_is_kept_for_git_and_resumed_in_a_fresh_checkout(
@@ -426,18 +458,18 @@ def test_the_fifth_study_s_run_state_is_kept_for_git_and_resumed_in_a_fresh_chec
     (long_run / "policy_step9000.pt").write_text("snapshot")
     (long_run / "policy_step6000.pt").write_text("the restart's export of the 6,000-step model")
     (long_run / "policy.pt").write_text("not a snapshot")
+    (long_run / "demo_regenerations.jsonl").write_text('{"fingerprint": "an earlier session"}\n')
     res = run("long_keep", **env)
     assert res.returncode == 0 and "step 7150" in res.stderr, res.stderr
     assert torch.load(keep / "checkpoint.pt")["step"] == 7150
     assert (keep / "logs" / "scalars" / "loss.csv").read_text() == "7150,6.9\n"
-    assert sorted(f.name for f in keep.iterdir()) == ["checkpoint.pt", "logs",
-                                                      "policy_step9000.pt"]  # fmt: skip
+    assert sorted(f.name for f in keep.iterdir()) == ["checkpoint.pt", "demo_regenerations.jsonl",
+                                                      "logs", "policy_step9000.pt"]  # fmt: skip
     # a checkout made afresh: no run folder; training resumes from the kept state, not step 6,000
     p["CKPT"].parent.mkdir(parents=True)
     (p["CKPT"].parent / "checkpoint.pt").write_bytes(b"step 6000")
     want = json.loads((ROOT / "checkpoints/ten_task/demos_manifest.json").read_text())["tasks"]
-    _write(demos / "manifest.json",
-           {"tasks": {t: {"splits": {"train": {"summary": {"kept": 80}}}} for t in want}})  # fmt: skip
+    _train_demos(demos / "manifest.json", {t: 80 for t in want})
     for f in sorted(long_run.rglob("*"), reverse=True):
         f.unlink() if f.is_file() else f.rmdir()
     long_run.rmdir()
@@ -448,6 +480,9 @@ def test_the_fifth_study_s_run_state_is_kept_for_git_and_resumed_in_a_fresh_chec
     assert torch.load(long_run / "checkpoint.pt")["step"] == 7150
     assert (long_run / "logs" / "scalars" / "loss.csv").is_file()
     assert (long_run / "policy_step9000.pt").read_text() == "snapshot"
+    # the earlier sessions' demo record goes on, with this checkout's regeneration
+    earlier, now = _regenerations(long_run)
+    assert earlier == {"fingerprint": "an earlier session"} and now["run_step"] == 7150
 
 
 def test_the_fifth_study_s_stages_choose_the_final_policy_and_the_registered_seeds(study):
