@@ -48,6 +48,7 @@ def cpu_generation(path: str = CPUINFO) -> str:
         ...     _ = f.write("processor\t: 0\ncpu family\t: 23\nmodel\t\t: 1\ncpu MHz\t\t: 1996.249\n")
         >>> cpu_generation(f.name)
         'family 23 model 1, 2.0 GHz'
+        >>> os.unlink(f.name)
     """
     cpu = _first_cpu(path)
     if "cpu family" not in cpu or "model" not in cpu:
