@@ -7,8 +7,9 @@ plots) into ``outputs/ten_task/regimes/<name>/shared`` (tracked), the ten-task s
 ``per_head=true`` (``.../per_head``); of the fine-tuning snapshots only the chosen one
 (``--chosen``) has per-head temperatures, from its shipped calibration. A folder that already
 holds its ``calibration.json`` is read, not refitted (an interrupted run resumes); a policy of
-the earlier ``regimes.json`` whose checkpoint is gone but whose calibration is there is read again
-from it (a fine-tuning run's folder in ``runs/`` is not in a fresh checkout).
+the earlier ``regimes.json`` that no scan lists but whose calibration is there is read again from
+it (a fine-tuning run's folder in ``runs/`` is not in a fresh checkout, and the chosen snapshot is
+then recorded at its shipped copy, which no scan lists either).
 
 Writes ``docs/results/regimes.json`` (key ``policies``, each with the registered studies run
 on it, matched by file hash: checkpoint_sha256, seeds, tasks and comparisons as in the study's
@@ -67,28 +68,37 @@ def _finetune(folder: Path, start: int) -> list[tuple[str, int, str]]:
             for s in sorted(found)]  # fmt: skip
 
 
-def _gone(old: dict, listed: set[str], out_root: Path) -> list[tuple[str, str, int, str, str]]:
-    """The policies of an earlier ``regimes.json`` whose checkpoint file is gone (a fine-tuning
-    run's snapshot lives in ``runs/``, which a fresh checkout lacks) but whose shared calibration
-    is on disk: ``(run, name, steps, checkpoint, sha256)``, to be read again, not dropped.
+def _unlisted(old: dict, listed: set[str], out_root: Path) -> list[tuple[str, str, int, str, str]]:
+    """The policies of an earlier ``regimes.json`` that this run's scan does not list but whose
+    shared calibration is on disk: ``(run, name, steps, checkpoint, sha256)``, to be read again,
+    not dropped. Such a policy's file is gone (a fine-tuning run's snapshot lives in ``runs/``,
+    which a fresh checkout lacks) or is the chosen snapshot's shipped copy, which the earlier
+    run recorded in its place (``checkpoints/overconfident/policy.pt``) and no scan lists.
 
     Example:
         >>> import tempfile
         >>> out = Path(tempfile.mkdtemp())
-        >>> (out / "ft_step300" / "shared").mkdir(parents=True)
-        >>> _ = (out / "ft_step300" / "shared" / "calibration.json").write_text("[]")
+        >>> for name in ("ft_step300", "ft_step600"):
+        ...     (out / name / "shared").mkdir(parents=True)
+        ...     _ = (out / name / "shared" / "calibration.json").write_text("[]")
+        >>> shipped = out / "policy.pt"  # ft_step600's shipped copy: the file is there
+        >>> _ = shipped.write_bytes(b"")
         >>> old = {"policies": [{"name": "ft_step300", "run": "fine-tune", "training_steps": 6300,
         ...     "checkpoint": "runs/ft/policy_step300.pt", "checkpoint_sha256": "ab"},
+        ...     {"name": "ft_step600", "run": "fine-tune", "training_steps": 6600,
+        ...     "checkpoint": str(shipped), "checkpoint_sha256": "ef"},
         ...     {"name": "ft_step900", "run": "fine-tune", "training_steps": 6900,
         ...     "checkpoint": "runs/ft/policy_step900.pt", "checkpoint_sha256": "cd"}]}
-        >>> _gone(old, set(), out)  # ft_step900 has no calibration left: nothing to read
-        [('fine-tune', 'ft_step300', 6300, 'runs/ft/policy_step300.pt', 'ab')]
+        >>> # ft_step900 has no calibration left: nothing to read
+        >>> [p[1] for p in _unlisted(old, set(), out)]
+        ['ft_step300', 'ft_step600']
+        >>> [p[1] for p in _unlisted(old, {"ft_step300", "ft_step600"}, out)]  # listed: scanned
+        []
     """
     return [
         (p["run"], p["name"], p["training_steps"], p["checkpoint"], p["checkpoint_sha256"])
         for p in old.get("policies", [])
         if p["name"] not in listed
-        and not (ROOT / p["checkpoint"]).is_file()
         and (out_root / p["name"] / "shared" / "calibration.json").is_file()
     ]
 
@@ -109,7 +119,9 @@ def _table(policies: list[dict]) -> str:
         "Written by `python scripts/regimes.py` from each policy's `uatorchrl calibrate` runs on "
         "the 25 calib demos per task (shared T; per head where that calibration ran). NLL of the "
         "joint action in nats; ECE of the translation head, 15 bins; intervals: 95 % episode "
-        "bootstrap (2,000 resamples). Summary and figure: [the results page](../results.md).",
+        "bootstrap (2,000 resamples); the ECE is biased upwards on 75-200 keyframes and "
+        "resampling adds that bias again, so a nearly calibrated head's interval can lie above "
+        "its point estimate. Summary and figure: [the results page](../results.md).",
         "",
         "| policy | steps | task | T shared | T per head (tr / rot / grip / coll) | joint NLL "
         "before [95% CI] | after [95% CI] | translation ECE before [95% CI] | after [95% CI] |",
@@ -158,7 +170,7 @@ def main() -> None:
     results = ROOT / a.results
     doc = json.loads(results.read_text()) if results.is_file() else {}
     todo = [(*t, None) for t in todo]
-    todo += _gone(doc, {t[1] for t in todo}, ROOT / a.out)  # read from their calibration
+    todo += _unlisted(doc, {t[1] for t in todo}, ROOT / a.out)  # read from their calibration
     todo.sort(key=lambda t: (t[0] == "fine-tune", t[2]))
     chosen = ROOT / a.chosen / "policy.pt"
     chosen_sha = sha256_file(chosen) if chosen.is_file() else None

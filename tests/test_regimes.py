@@ -113,7 +113,8 @@ def test_studies_are_matched_to_the_policy_by_its_file_s_hash(tmp_path: Path) ->
 
 def test_the_regimes_script_keeps_a_policy_whose_run_folder_is_gone() -> None:
     """``scripts/regimes.py``'s doctests: a fine-tune snapshot whose file went with its run
-    folder is read again from its calibration, one without a calibration is not."""
+    folder, or that an earlier run recorded at its shipped copy, is read again from its
+    calibration; one without a calibration is not."""
     import doctest
     import importlib.util
 
