@@ -333,6 +333,9 @@ def test_evaluate_under_a_variation(tiny_checkpoint, tmp_path, capsys, pickcube_
     assert "0 of 1 episodes already" in capsys.readouterr().out
     rows = [json.loads(x) for x in raw_lines(out / "episodes.jsonl")]
     assert len(rows) == 2 and rows[1]["fingerprint"] != varied["fingerprint"]
+    # each command's start is recorded, with what the folder held: which machine played what
+    sessions = json.loads((out / "run.json").read_text())["sessions"]
+    assert [s["episodes_on_disk"] for s in sessions] == [0, 1]
     assert rows[1]["digest"] != varied["digest"]  # the noise changed the cloud it saw
     assert run("evaluate", common + ["variation.preset=nosuch"]) == 2
     assert "unknown variation preset" in capsys.readouterr().err
