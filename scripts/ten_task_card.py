@@ -8,9 +8,9 @@ successes on seeds 2,000,000-049 are its model card's table (its own study, ever
 keyframes). ``OVERCONFIDENT_SUCCESS``: the over-confident fine-tune's greedy success per task,
 from the fourth study's greedy arm (``outputs/ten_task/overconfident/study``, test seeds
 2,000,400-499; a task whose arm is unfinished is listed as such), beside the 6,000-step model's
-greedy on the same seeds (``outputs/ten_task/long/base``). :func:`long_block`: the fifth study's
-12,000-step model the same way, and the default-checkpoint rule's table and verdict (a block of
-the card once that study's runs exist).
+greedy on the same seeds (``outputs/ten_task/long/base``). ``LONG_SUCCESS`` (:func:`long_block`):
+the fifth study's 12,000-step model the same way, and the default-checkpoint rule's table and
+verdict; an arm still running is listed as such.
 
 Usage::
 
@@ -221,7 +221,7 @@ successful episodes took 3-5 keyframes, so the cut costs it little).
 (0/30 each) and were dropped by the plan's rule before any uncertainty-aware episode. The
 issue allowed "at least eight tasks, saying why": the grid (next section)."""
     return {"TEN_TASK_SUMMARY": summary, "TEN_TASK_SUCCESS": success,
-            "OVERCONFIDENT_SUCCESS": overconfident_block()}  # fmt: skip
+            "OVERCONFIDENT_SUCCESS": overconfident_block(), "LONG_SUCCESS": long_block()}  # fmt: skip
 
 
 def _beside(
