@@ -334,7 +334,7 @@ def test_evaluate_under_a_variation(tiny_checkpoint, tmp_path, capsys, pickcube_
     rows = [json.loads(x) for x in raw_lines(out / "episodes.jsonl")]
     assert len(rows) == 2 and rows[1]["fingerprint"] != varied["fingerprint"]
     # each command's start is recorded, with what the folder held: which machine played what
-    sessions = json.loads((out / "run.json").read_text())["sessions"]
+    sessions = [json.loads(x) for x in (out / "sessions.jsonl").read_text().splitlines()]
     assert [s["episodes_on_disk"] for s in sessions] == [0, 1]
     assert rows[1]["digest"] != varied["digest"]  # the noise changed the cloud it saw
     assert run("evaluate", common + ["variation.preset=nosuch"]) == 2

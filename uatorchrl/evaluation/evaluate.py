@@ -43,6 +43,7 @@ from uatorchrl.evaluation.store import (
     EpisodeLog,
     current_rows,
     fingerprint,
+    log_session,
     read_episodes,
     sha256_file,
     write_run_file,
@@ -536,8 +537,9 @@ def evaluate(cfg: EvaluateConfig) -> dict[str, Any]:
     if run["threads"]:
         torch.set_num_threads(int(run["threads"]))
     out = Path(run["out"])
+    write_run_file(out, run)
     rows = read_episodes(out)
-    write_run_file(out, run, episodes_on_disk=len(rows))
+    log_session(out, len(rows))
     todo = _todo(run, rows)
     session = _Session(run, rows, done=len(run["seeds"]) * len(todo) - sum(map(len, todo.values())))
     try:

@@ -48,12 +48,14 @@ __all__ = [
     "KEYFRAMES_FILE",
     "FINGERPRINT_KEYS",
     "RUN_FILE",
+    "SESSIONS_FILE",
     "GZ",
     "EpisodeLog",
     "compress_log",
     "current_rows",
     "fingerprint",
     "keyframe_blocks",
+    "log_session",
     "log_files",
     "log_lines",
     "read_episodes",
@@ -65,6 +67,7 @@ __all__ = [
 EPISODES_FILE = "episodes.jsonl"
 KEYFRAMES_FILE = "keyframes.jsonl"
 RUN_FILE = "run.json"
+SESSIONS_FILE = "sessions.jsonl"
 FINGERPRINT_KEYS: dict[str, tuple[str, ...]] = {
     "greedy": ("checkpoint_sha256", "split", "max_keyframes", "cameras"),
     "ua-uncalibrated": (
@@ -142,7 +145,7 @@ def _prints(run: dict[str, Any]) -> dict[tuple[str, str], str]:
     return {(t, s): fingerprint(run, s, t) for s in run["strategies"] for t in run["tasks"]}
 
 
-def write_run_file(out: Path, run: dict[str, Any], episodes_on_disk: int | None = None) -> None:
+def write_run_file(out: Path, run: dict[str, Any]) -> None:
     """``<out>/run.json``: the resolved settings and the strategies' fingerprints (atomic):
     ``{strategy: fingerprint}``, or ``{strategy: {task: fingerprint}}`` where they differ by
     task (a deployment profile).
@@ -152,23 +155,6 @@ def write_run_file(out: Path, run: dict[str, Any], episodes_on_disk: int | None 
     strategy it does not run, another fingerprint, seeds beyond its own) under ``"earlier"``,
     newest first: :func:`run_configs` reads them back, so each strategy's episodes stay
     readable after the next command.
-
-    Every call also appends to ``"sessions"`` when and on what machine it started (and, given
-    ``episodes_on_disk``, how many episode lines the folder held then): a run resumed on
-    another machine says which episodes each machine played (the simulation's outcome can
-    differ between CPUs).
-
-    Examples:
-        >>> import tempfile
-        >>> out = Path(tempfile.mkdtemp())
-        >>> run = {"checkpoint_sha256": "ab", "split": "test", "max_keyframes": 10,
-        ...        "cameras": "default", "tasks": ["PickCube-v1"], "strategies": ["greedy"],
-        ...        "seeds": [2000000]}
-        >>> write_run_file(out, run)
-        >>> write_run_file(out, run, episodes_on_disk=1)  # resumed: the first session is kept
-        >>> doc = json.loads((out / RUN_FILE).read_text())
-        >>> [s.get("episodes_on_disk") for s in doc["sessions"]], "cores" in doc["sessions"][0]["machine"]
-        ([None, 1], True)
     """
     out.mkdir(parents=True, exist_ok=True)
     tmp = out / (RUN_FILE + ".tmp")
@@ -182,15 +168,34 @@ def write_run_file(out: Path, run: dict[str, Any], episodes_on_disk: int | None 
     earlier = _earlier(out / RUN_FILE, run)
     if earlier:
         doc["earlier"] = earlier
-    session: dict[str, Any] = {
-        "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "machine": machine_summary(),
-    }
-    if episodes_on_disk is not None:
-        session["episodes_on_disk"] = episodes_on_disk
-    doc["sessions"] = [*_sessions(out / RUN_FILE), session]
     tmp.write_text(json.dumps(doc, indent=1, default=str))
     os.replace(tmp, out / RUN_FILE)
+
+
+def log_session(out: Path, episodes_on_disk: int) -> dict[str, Any]:
+    """Append one line to ``<out>/sessions.jsonl``: when an evaluation command started on this
+    folder, on what machine, and how many episode lines the folder held then. A run resumed on
+    another machine thus says which machine played which episodes (the simulation's outcome can
+    differ between CPUs); ``run.json`` stays a function of the settings alone.
+
+    Examples:
+        >>> import tempfile
+        >>> out = Path(tempfile.mkdtemp())
+        >>> _ = log_session(out, 0)
+        >>> _ = log_session(out, 12)  # resumed
+        >>> lines = [json.loads(x) for x in (out / SESSIONS_FILE).read_text().splitlines()]
+        >>> [x["episodes_on_disk"] for x in lines], "cores" in lines[0]["machine"]
+        ([0, 12], True)
+    """
+    out.mkdir(parents=True, exist_ok=True)
+    line = {
+        "started": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "machine": machine_summary(),
+        "episodes_on_disk": int(episodes_on_disk),
+    }
+    with open(out / SESSIONS_FILE, "a") as fh:
+        fh.write(json.dumps(line) + "\n")
+    return line
 
 
 def _covers(new: dict[str, Any], old: dict[str, Any]) -> bool:
@@ -204,16 +209,6 @@ def _covers(new: dict[str, Any], old: dict[str, Any]) -> bool:
     return set(old["seeds"]) <= set(new["seeds"]) and all(
         mine.get(k) == v for k, v in theirs.items()
     )
-
-
-def _sessions(path: Path) -> list[dict[str, Any]]:
-    """The ``"sessions"`` an existing ``run.json`` lists ([] for none, or a file before them)."""
-    try:
-        prev = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return []
-    sessions = prev.get("sessions") if isinstance(prev, dict) else None
-    return list(sessions) if isinstance(sessions, list) else []
 
 
 def _earlier(path: Path, run: dict[str, Any]) -> list[dict[str, Any]]:
