@@ -60,11 +60,12 @@
 #                    (default 12000) in LONG_RUN (default runs/ten_task_long), a snapshot at 9,000
 #   long_record      (run by long_train) which train demos this regeneration holds, against the
 #                    reference manifest -> LONG_RUN/demo_regenerations.jsonl
-#   long_keep        the run's state (checkpoint, logs, snapshots) -> LONG_KEEP (default
-#                    checkpoints/ten_task_long/run_state), to commit: long_train resumes from it
-#                    in a checkout without the run folder
+#   long_keep        the run's state (checkpoint, logs, snapshots; once finished, its policy)
+#                    -> LONG_KEEP (default checkpoints/ten_task_long/run_state), to commit:
+#                    long_train resumes from it in a checkout without the run folder
 #   long_choose      the finished run's policy and 9,000-step snapshot -> LONG (default
-#                    checkpoints/ten_task_long), its calibration (shared, per head)
+#                    checkpoints/ten_task_long), its calibration (shared, per head); from
+#                    LONG_KEEP where the checkout has no run folder (no train demos needed)
 #   long_select      the selector: offline sweep, online check on calib seeds 1,000,640-659
 #   long_study       greedy, ua-uncalibrated, ua-calibrated on test seeds 2,000,400-499
 #   long_base        the 6,000-step model's greedy on the same seeds
@@ -634,9 +635,20 @@ stage_long_keep() {
   # not the restart's export of its starting point: that is $CKPT (step $STEPS)
   find "$LONG_RUN" -maxdepth 1 -name 'policy_step*.pt' ! -name "policy_step$STEPS.pt" \
     -exec cp {} "$LONG_KEEP/" \;
+  # the finished run's policy too, so that long_choose needs no run folder (nor train demos)
+  if [ -f "$LONG_RUN/policy.pt" ] &&
+    [ "$(long_step "$LONG_KEEP/checkpoint.pt")" -ge "$LONG_STEPS" ]; then
+    cp "$LONG_RUN/policy.pt" "$LONG_KEEP/policy.pt"
+  fi
   py "import sys, torch
 print('long_keep: step', torch.load(sys.argv[1], map_location='cpu', weights_only=False)['step'],
       'in', sys.argv[2], '(commit it)')" "$LONG_KEEP/checkpoint.pt" "$LONG_KEEP" >&2
+}
+
+# the step of training state $1 (the script stops if it cannot be read)
+long_step() {
+  py "import sys, torch
+print(torch.load(sys.argv[1], map_location='cpu', weights_only=False)['step'])" "$1"
 }
 
 LONG=${LONG:-checkpoints/ten_task_long}
@@ -644,14 +656,24 @@ LONG_OUT=$OUT/long
 SIX_TASKS="[PickCube-v1,PushCube-v1,PullCube-v1,StackCube-v1,PlaceSphere-v1,LiftPegUpright-v1]"
 
 stage_long_choose() {
-  # the registered policy is the run's final one, whatever its validation says
-  py "import sys, torch
-step = torch.load(sys.argv[1], map_location='cpu', weights_only=False)['step']
-sys.exit(f'{sys.argv[1]} is at step {step} of {sys.argv[2]}: finish training first (long_train)'
-         if step < int(sys.argv[2]) else 0)" "$LONG_RUN/checkpoint.pt" "$LONG_STEPS"
+  # the registered policy is the run's final one, whatever its validation says; in a fresh
+  # checkout (no run folder) the state long_keep committed
+  local state=$LONG_RUN
+  [ -f "$LONG_RUN/checkpoint.pt" ] || state=$LONG_KEEP
+  if [ ! -f "$state/checkpoint.pt" ]; then
+    echo "long_choose: no $LONG_RUN/checkpoint.pt nor $LONG_KEEP/checkpoint.pt: run long_train" >&2
+    exit 2
+  fi
+  local step
+  step=$(long_step "$state/checkpoint.pt")
+  if [ "$step" -lt "$LONG_STEPS" ]; then
+    echo "$state/checkpoint.pt is at step $step of $LONG_STEPS: finish training first" \
+      "(long_train)" >&2
+    exit 1
+  fi
   mkdir -p "$LONG/calibration"
-  [ -f "$LONG/policy.pt" ] || cp "$LONG_RUN/policy.pt" "$LONG/policy.pt"
-  [ -f "$LONG/policy_step9000.pt" ] || cp "$LONG_RUN/policy_step9000.pt" "$LONG/policy_step9000.pt"
+  [ -f "$LONG/policy.pt" ] || cp "$state/policy.pt" "$LONG/policy.pt"
+  [ -f "$LONG/policy_step9000.pt" ] || cp "$state/policy_step9000.pt" "$LONG/policy_step9000.pt"
   [ -f "$LONG/calibration/temperatures.json" ] ||
     run "$U" calibrate write_shipped=true checkpoint="$LONG/policy.pt" out="$LONG/calibration"
   [ -f "$LONG/calibration/per_head/temperatures.json" ] ||

@@ -465,6 +465,14 @@ def test_the_fifth_study_s_run_state_is_kept_for_git_and_resumed_in_a_fresh_chec
     assert (keep / "logs" / "scalars" / "loss.csv").read_text() == "7150,6.9\n"
     assert sorted(f.name for f in keep.iterdir()) == ["checkpoint.pt", "demo_regenerations.jsonl",
                                                       "logs", "policy_step9000.pt"]  # fmt: skip
+    # the finished run's policy is kept too: long_choose then needs no run folder
+    torch.save({"step": 12000}, long_run / "checkpoint.pt")
+    (long_run / "policy.pt").write_text("the 12,000-step policy")
+    assert run("long_keep", **env).returncode == 0
+    assert (keep / "policy.pt").read_text() == "the 12,000-step policy"
+    for state in (long_run, keep):  # back to the unfinished run
+        torch.save({"step": 7150}, state / "checkpoint.pt")
+    (keep / "policy.pt").unlink()
     # a checkout made afresh: no run folder; training resumes from the kept state, not step 6,000
     p["CKPT"].parent.mkdir(parents=True)
     (p["CKPT"].parent / "checkpoint.pt").write_bytes(b"step 6000")
@@ -506,6 +514,22 @@ def test_the_fifth_study_s_stages_choose_the_final_policy_and_the_registered_see
     assert (long / "policy.pt").read_text() == "policy.pt"
     assert (long / "policy_step9000.pt").read_text() == "policy_step9000.pt"
     shared, heads = commands()
+    # a fresh checkout: no run folder, the state long_keep committed (unfinished, then finished)
+    fresh, keep = long.parent / "fresh", p["LONG_KEEP"]
+    keep.mkdir()
+    torch.save({"step": 11950}, keep / "checkpoint.pt")
+    res = run("long_choose", LONG_RUN=str(long.parent / "gone"), LONG=str(fresh))
+    assert res.returncode != 0 and "at step 11950 of 12000: finish training first" in res.stderr
+    torch.save({"step": 12000}, keep / "checkpoint.pt")
+    for name in ("policy.pt", "policy_step9000.pt"):
+        (keep / name).write_text(f"kept {name}")
+    res = run("long_choose", LONG_RUN=str(long.parent / "gone"), LONG=str(fresh))
+    assert res.returncode == 0, res.stderr
+    assert (fresh / "policy.pt").read_text() == "kept policy.pt"
+    assert (fresh / "policy_step9000.pt").read_text() == "kept policy_step9000.pt"
+    res = run("long_choose", LONG_RUN=str(long.parent / "gone"), LONG=str(fresh),
+              LONG_KEEP=str(long.parent / "none"))  # fmt: skip
+    assert res.returncode == 2 and "run long_train" in res.stderr
     assert shared[0] == heads[0] == "calibrate"
     assert _args(shared)["out"] == f"{long}/calibration" and "per_head" not in _args(shared)
     assert _args(heads)["per_head"] == "true"
