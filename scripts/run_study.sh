@@ -727,7 +727,7 @@ stage_long_report() {
   # the default-checkpoint runs, paired on their 300 seeds: exploratory, no primary (the rule
   # itself is the 12,000-step model's mean against 66.0 %; these are reported beside it)
   local D="$LONG_OUT/default" B="$LONG_OUT/default_base" H="$LONG_OUT/default_shipped"
-  run "$U" study across_policies=true moves_baseline=null \
+  run "$U" study write_shipped=true across_policies=true moves_baseline=null \
     "arms=[greedy-12000=$D:greedy,six-task=$H:greedy,greedy-6000=$B:greedy]" \
     "primary=[]" "secondary=[greedy-12000 vs six-task,greedy-12000 vs greedy-6000]" \
     out="$RESULTS/long_default.json"

@@ -570,6 +570,8 @@ def test_the_fifth_study_s_stages_choose_the_final_policy_and_the_registered_see
     rd = _args(rep_default)
     assert rep_default[0] == "study" and rd["out"] == f"{results}/long_default.json"
     assert rd["primary"] == "[]" and rd["across_policies"] == "true"  # exploratory: no primary
+    # both write the shipped docs/results/ files (the guard refuses them otherwise)
+    assert rd["write_shipped"] == r["write_shipped"] == "true"
     assert f"greedy-12000={out}/long/default:greedy" in rd["arms"]
     assert f"six-task={out}/long/default_shipped:greedy" in rd["arms"]
     assert f"greedy-6000={out}/long/default_base:greedy" in rd["arms"]
