@@ -16,6 +16,7 @@ nav:
       - Under distractors: studies/distractors.md
       - Tuned per task: studies/tuned.md
       - An over-confident policy: studies/overconfident.md
+      - A longer-trained model: studies/long.md
       - Six-task study: studies/six-task.md
       - Temperatures per policy: results/regimes.md
       - Where and when they ran: studies/provenance.md

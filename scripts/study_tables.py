@@ -1,7 +1,7 @@
 """Markdown tables of a ``study.json`` (``uatorchrl study``) for ``docs/results.md``.
 
 Per task: each arm's success with its Wilson 95 % interval, the primary paired difference
-(e.g. ua-calibrated - greedy) with its bootstrap interval, won / lost pairs and McNemar's p, and from
+(e.g. ua-calibrated - greedy; in a report without a primary, its first comparison) with its bootstrap interval, won / lost pairs and McNemar's p, and from
 ``selector_moves`` the share of keyframes the selector moved off the argmax and by how much;
 then every comparison in one line each, Spearman's rank correlation of the gain with greedy's
 success (exploratory), and the selector moves pooled.
@@ -41,7 +41,8 @@ def _moves(m: dict | None) -> str:
 
 def tables(doc: dict) -> str:
     tasks = list(doc["tasks"])
-    prim = next(c for c in doc["comparisons"] if c["role"] == "primary")
+    # the table's comparison: the primary, or in an exploratory report (none) the first listed
+    prim = next((c for c in doc["comparisons"] if c["role"] == "primary"), doc["comparisons"][0])
     a, b = prim["a"], prim["b"]
     moves = doc.get("selector_moves", {}).get(a, {})
     # the baseline first, then the first study's order, then the document's

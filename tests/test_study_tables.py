@@ -51,3 +51,13 @@ def test_another_primary_and_a_task_that_never_moved():
     pick = next(x for x in lines if x.startswith("| PickCube-v1"))
     assert pick.endswith("| 0 % | — |")
     assert "- moves of released: none in 10 keyframes" in lines
+
+
+def test_a_report_without_a_primary_tabulates_its_first_comparison():
+    doc = copy.deepcopy(json.loads((ROOT / "docs" / "results" / "study.json").read_text()))
+    for c in doc["comparisons"]:
+        c["role"] = "secondary"
+    first = doc["comparisons"][0]
+    lines = _tables()(doc).splitlines()
+    assert f"{first['a']} - {first['b']} (points)" in lines[0]
+    assert f"| **equal-weight mean** | {first['pairs']} |" in "\n".join(lines)

@@ -88,6 +88,8 @@ def holm(pvalues: Sequence[float]) -> list[float]:
         [0.2]
         >>> holm([])
         []
+        >>> holm([1e-23, 0.5])  # a tiny p stays itself times m, not 0
+        [2e-23, 0.5]
     """
     p = np.asarray(pvalues, dtype=np.float64)
     m = p.size
@@ -97,7 +99,8 @@ def holm(pvalues: Sequence[float]) -> list[float]:
     adj = np.minimum(1.0, np.maximum.accumulate(p[order] * (m - np.arange(m))))
     out = np.empty(m)
     out[order] = adj
-    return [float(round(x, 15)) for x in out]
+    # 15 decimals drop float noise (0.30000000000000004); a p below that is kept as it is
+    return [float(round(x, 15)) if x >= 1e-15 else float(x) for x in out]
 
 
 def parse_arm(spec: str) -> tuple[str, str, str]:
