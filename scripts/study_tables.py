@@ -1,8 +1,9 @@
 """Markdown tables of a ``study.json`` (``uatorchrl study``) for ``docs/results.md``.
 
 Per task: each arm's success with its Wilson 95 % interval, the primary paired difference
-(e.g. ua-calibrated - greedy; in a report without a primary, its first comparison) with its bootstrap interval, won / lost pairs and McNemar's p, and from
-``selector_moves`` the share of keyframes the selector moved off the argmax and by how much;
+(e.g. ua-calibrated - greedy; in a report without a primary, its first comparison) with its
+bootstrap interval, won / lost pairs and McNemar's p, and from ``selector_moves`` the share of
+keyframes the selector moved off the argmax and by how much;
 then every comparison in one line each, Spearman's rank correlation of the gain with greedy's
 success (exploratory), and the selector moves pooled.
 
