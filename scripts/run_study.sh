@@ -635,14 +635,13 @@ stage_long_keep() {
   # not the restart's export of its starting point: that is $CKPT (step $STEPS)
   find "$LONG_RUN" -maxdepth 1 -name 'policy_step*.pt' ! -name "policy_step$STEPS.pt" \
     -exec cp {} "$LONG_KEEP/" \;
+  local step
+  step=$(long_step "$LONG_KEEP/checkpoint.pt")
   # the finished run's policy too, so that long_choose needs no run folder (nor train demos)
-  if [ -f "$LONG_RUN/policy.pt" ] &&
-    [ "$(long_step "$LONG_KEEP/checkpoint.pt")" -ge "$LONG_STEPS" ]; then
+  if [ -f "$LONG_RUN/policy.pt" ] && [ "$step" -ge "$LONG_STEPS" ]; then
     cp "$LONG_RUN/policy.pt" "$LONG_KEEP/policy.pt"
   fi
-  py "import sys, torch
-print('long_keep: step', torch.load(sys.argv[1], map_location='cpu', weights_only=False)['step'],
-      'in', sys.argv[2], '(commit it)')" "$LONG_KEEP/checkpoint.pt" "$LONG_KEEP" >&2
+  echo "long_keep: step $step in $LONG_KEEP (commit it)" >&2
 }
 
 # the step of training state $1 (the script stops if it cannot be read)
