@@ -3,7 +3,7 @@
 Runs the same held-out seeds of one task with a torchrl ``Collector`` (1 worker) and a
 ``MultiSyncCollector`` (2 workers), side by side in one process, and prints the ratio; then
 times the policy alone (voxelize + actor + temperature + selector + decoder) on real
-observations, batch 1. The policy is the shipped checkpoint (``--checkpoint``) with the
+observations, batch 1. The policy is the six-task checkpoint (``--checkpoint``) with the
 ``ua-calibrated`` strategy and its temperatures when they exist, else ``greedy``.
 
 Usage::
@@ -35,7 +35,9 @@ from uatorchrl.policy import make_policy
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--checkpoint", default="checkpoints/policy.pt")
+    # the six-task model, on which docs/performance.md's figures were measured (the default
+    # checkpoint then); --checkpoint checkpoints/policy.pt for today's default
+    p.add_argument("--checkpoint", default="checkpoints/six_task/policy.pt")
     p.add_argument("--task", default="PickCube-v1")
     p.add_argument("--episodes", type=int, default=8)
     p.add_argument("--max-keyframes", type=int, default=8)

@@ -440,10 +440,12 @@ def main() -> None:
         "8 tasks and per-task cuts (overrides --checkpoint, --selector-file, --tasks, "
         "--max-keyframes)",
     )
-    p.add_argument("--checkpoint", default="checkpoints/policy.pt")
+    # the six-task model (the default checkpoint when docs/performance.md's figures were
+    # measured): its figures stay reproducible with the defaults
+    p.add_argument("--checkpoint", default="checkpoints/six_task/policy.pt")
     p.add_argument(
         "--selector-file",
-        default="checkpoints/calibration/selector.json",
+        default="checkpoints/six_task/calibration/selector.json",
         help="the sweep's choice (the study's selector); null: the default selector",
     )
     p.add_argument("--temperatures", default=None, help="default: the checkpoint's calibration")

@@ -712,8 +712,11 @@ stage_long_default_base() {
   default_run "$CKPT" "$CAL/temperatures.json" default_base
 }
 
+# the six-task model (checkpoints/policy.pt when this study ran; the rule made the 12,000-step
+# model the default, and the six-task model moved to checkpoints/six_task/)
 stage_long_default_shipped() {
-  default_run checkpoints/policy.pt checkpoints/calibration/temperatures.json default_shipped
+  default_run checkpoints/six_task/policy.pt checkpoints/six_task/calibration/temperatures.json \
+    default_shipped
 }
 
 stage_long_report() {

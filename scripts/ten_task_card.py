@@ -5,7 +5,8 @@ falls back to the screen's 30 seeds, and says so) and of ``outputs/ten_task/scre
 rewrites the blocks between ``<!-- BEGIN TEN_TASK_SUMMARY ... -->`` / ``<!-- END ... -->`` (and
 ``TEN_TASK_SUCCESS``) of ``docs/model-card.md``. The shipped six-task model's per-task
 successes on seeds 2,000,000-049 are its model card's table (its own study, every task cut at 10
-keyframes). ``OVERCONFIDENT_SUCCESS``: the over-confident fine-tune's greedy success per task,
+keyframes; the six-task model is ``checkpoints/six_task/`` since the 12,000-step model became the
+default). ``OVERCONFIDENT_SUCCESS``: the over-confident fine-tune's greedy success per task,
 from the fourth study's greedy arm (``outputs/ten_task/overconfident/study``, test seeds
 2,000,400-499; a task whose arm is unfinished is listed as such), beside the 6,000-step model's
 greedy on the same seeds (``outputs/ten_task/long/base``). ``LONG_SUCCESS`` (:func:`long_block`):
@@ -52,7 +53,7 @@ CUTS = {"PickCube-v1": 6, "PushCube-v1": 6, "PullCube-v1": 6, "StackCube-v1": 8,
 
 
 def shipped_successes(card: str) -> dict[str, int]:
-    """The shipped model's greedy successes per task (of its 50 study seeds), from its card table.
+    """The six-task model's greedy successes per task (of its 50 study seeds), from its card table.
 
     Examples:
         >>> shipped_successes(CARD.read_text())["PickCube-v1"]  # from the repository root
@@ -60,7 +61,7 @@ def shipped_successes(card: str) -> dict[str, int]:
     """
     start = card.find(SHIPPED_SECTION)
     if start < 0:
-        raise SystemExit(f"{CARD} has no section {SHIPPED_SECTION!r} (the shipped model's table)")
+        raise SystemExit(f"{CARD} has no section {SHIPPED_SECTION!r} (the six-task model's table)")
     body = card[start + len(SHIPPED_SECTION) :].split("\n###", 1)[0]
     out = {}
     for task, pct in re.findall(r"^\| (\S+-v1) \| \*\*([\d.]+) %", body, flags=re.M):
@@ -188,8 +189,10 @@ many samples by the end as in the six-task run (~3,000 against ~3,270), so the d
 points to interference with PullCubeTool, which shares their cube and their "pull"
 instructions, more than to exposure.
 
-**Decision: beside, not instead of, `checkpoints/policy.pt`.** The default checkpoint stays the
-six-task model: it is the better policy on every task it knows except {better}.
+**Decision: beside, not instead of, the six-task model** (then `checkpoints/policy.pt`, now
+`checkpoints/six_task/`). The default checkpoint stayed the six-task model: it is the better
+policy on every task it knows except {better}. (The 12,000-step model below, this run trained
+on, replaced it as the default.)
 The ten-task checkpoint ships in `checkpoints/ten_task/` with its calibration
 (`checkpoints/ten_task/calibration/`: temperatures shared and per head, reliability diagrams,
 the sweep's `selector.json`), its snapshots and this card; every recipe takes it with
@@ -210,9 +213,9 @@ The study's greedy arm (`bash scripts/run_study.sh study`, `outputs/ten_task/stu
 2,000,000-2,000,149, never seen in training or calibration), each task cut at twice its
 longest expert demo (the plan's rule), 2 workers; the AMD EPYC 2-core VMs of 2026-12-20/21.
 The two tasks the screen left out: its 30 seeds. Wilson 95 % score intervals; the means weigh
-tasks equally (± the SE of that mean, `sqrt(sum p(1-p)/n) / tasks`). The shipped model's
+tasks equally (± the SE of that mean, `sqrt(sum p(1-p)/n) / tasks`). The six-task model's
 column is its own study (seeds 2,000,000-2,000,049, every task cut at 10 keyframes): the same
-scenes, a looser cut for PickCube, PushCube and PullCube (6 here; the shipped model's
+scenes, a looser cut for PickCube, PushCube and PullCube (6 here; the six-task model's
 successful episodes took 3-5 keyframes, so the cut costs it little).
 
 {table}
@@ -317,7 +320,8 @@ def long_block() -> str:
         verdict = "The rule is decided once the 12,000-step model's run is complete."
     elif rule[0] >= record[0] - 1e-9:  # both are counts of 300: reaching means >= 198
         verdict = (f"**It reaches the record** ({rule[0]:.1f} % against {record[0]:.1f} %): by the "
-                   "registered rule it becomes `checkpoints/policy.pt`.")  # fmt: skip
+                   "registered rule it became `checkpoints/policy.pt`, the default (the six-task "
+                   "model moved to `checkpoints/six_task/`).")  # fmt: skip
     else:
         verdict = (f"**It falls short of the record by {record[0] - rule[0]:.1f} points** "
                    f"({rule[0]:.1f} % against {record[0]:.1f} %): by the registered rule the "

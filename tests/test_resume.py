@@ -1,7 +1,8 @@
 """Resume, proven on a real run: an evaluation killed with SIGKILL after some episodes and
 started again gives the results of an uninterrupted run, and leaves no collector worker behind.
 
-Uses the shipped checkpoint (a trained policy, so episodes end in different ways) on PickCube-v1;
+Uses the shipped six-task checkpoint (a trained policy, so episodes end in different ways; the
+default before the 12,000-step model, on which these seeds were chosen) on PickCube-v1;
 the killed run has a 2-worker ``MultiSyncCollector``, the reference and the resumed run one
 in-process worker.
 """
@@ -26,7 +27,7 @@ pytestmark = [pytest.mark.sim, pytest.mark.workers]
 
 REPO = Path(__file__).resolve().parents[1]
 ARGS = [
-    f"checkpoint={REPO / 'checkpoints' / 'policy.pt'}",
+    f"checkpoint={REPO / 'checkpoints' / 'six_task' / 'policy.pt'}",
     "selector_file=null",
     "tasks=[PickCube-v1]",
     "strategies=[greedy]",

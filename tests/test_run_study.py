@@ -561,7 +561,7 @@ def test_the_fifth_study_s_stages_choose_the_final_policy_and_the_registered_see
     assert d["checkpoint"] == f"{long}/policy.pt" and d["out"] == f"{out}/long/default"
     # beside it, played here on the same seeds and cut: the 6,000-step and the six-task model
     for cmd, ckpt, folder in ((default_base, str(p["CKPT"]), "default_base"),
-                              (default_shipped, "checkpoints/policy.pt", "default_shipped")):  # fmt: skip
+                              (default_shipped, "checkpoints/six_task/policy.pt", "default_shipped")):  # fmt: skip
         a = _args(cmd)
         assert (a["checkpoint"], a["out"]) == (ckpt, f"{out}/long/{folder}")
         assert {k: a[k] for k in ("tasks", "seed_offset", "episodes", "collector.max_keyframes",

@@ -1,12 +1,14 @@
-"""Regression test of the shipped policy: ``checkpoints/policy.pt`` and its temperatures.
+"""Regression test of the shipped policies: ``checkpoints/policy.pt`` (the default, the ten-task
+model trained 12,000 steps) and ``checkpoints/six_task/policy.pt``, each with its temperatures.
 
-Guards the shipped checkpoint, the shipped ``checkpoints/calibration/temperatures.json`` and the
+Guards each shipped checkpoint, its shipped ``calibration/temperatures.json`` and the
 deployed pipeline (``make_policy``: voxelizer -> actor -> TemperatureScaler -> selector ->
 signals -> decoder, default selector) against silent changes: a replaced or corrupted file, a
 weight or temperature that moved, a changed default (``tau``, distance, method), or a change of
 any stage that makes the shipped policy act differently. It reruns the three strategies on the
 stored synthetic observations ``tests/data/reference_input.npz`` and compares with
-``tests/data/reference_outputs.json``, both written by ``scripts/record_reference_outputs.py``.
+``tests/data/reference_outputs.json``, both written by ``scripts/record_reference_outputs.py``
+(the six-task model's: ``tests/data/six_task/``, recorded when it was the default).
 
 If the checkpoint, the temperatures or the input were replaced on purpose, every test here
 fails with a message saying to rerun that script (they never skip). Besides the record, two
@@ -27,7 +29,7 @@ from __future__ import annotations
 import hashlib
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import pytest
@@ -42,11 +44,35 @@ from uatorchrl.policy import BASE_STRATEGIES as STRATEGIES
 from uatorchrl.policy import make_policy
 
 REPO = Path(__file__).resolve().parents[1]
-CHECKPOINT = REPO / DEFAULT_CHECKPOINT
-TEMPERATURES = REPO / "checkpoints" / "calibration" / "temperatures.json"
-INPUT = REPO / "tests" / "data" / "reference_input.npz"
-RECORD = REPO / "tests" / "data" / "reference_outputs.json"
 SCRIPT = "scripts/record_reference_outputs.py"
+
+
+class Shipped(NamedTuple):
+    """A shipped policy's files, its record and the command that re-records it."""
+
+    checkpoint: Path
+    temperatures: Path
+    input: Path
+    record: Path
+    command: str
+
+
+_SIX = ("checkpoints/six_task/policy.pt", "checkpoints/six_task/calibration/temperatures.json",
+        "tests/data/six_task/reference_input.npz", "tests/data/six_task/reference_outputs.json")  # fmt: skip
+SHIPPED = {
+    "default": Shipped(
+        REPO / DEFAULT_CHECKPOINT,
+        REPO / "checkpoints" / "calibration" / "temperatures.json",
+        REPO / "tests" / "data" / "reference_input.npz",
+        REPO / "tests" / "data" / "reference_outputs.json",
+        f"python {SCRIPT}",
+    ),
+    "six_task": Shipped(
+        *(REPO / f for f in _SIX),
+        f"python {SCRIPT} --checkpoint {_SIX[0]} --temperatures {_SIX[1]} --input {_SIX[2]} "
+        f"--out {_SIX[3]} --keep-input",
+    ),
+}
 
 ACTION_ATOL = 1e-5
 LOGITS_ATOL = 1e-4
@@ -66,12 +92,12 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def _stale(record: dict[str, Any]) -> list[str]:
+def _stale(record: dict[str, Any], shipped: Shipped) -> list[str]:
     """The files whose sha256 differs from the record's."""
     files = (
-        ("checkpoint", CHECKPOINT, "checkpoint_sha256"),
-        ("temperatures", TEMPERATURES, "temperatures_sha256"),
-        ("reference input", INPUT, "input_sha256"),
+        ("checkpoint", shipped.checkpoint, "checkpoint_sha256"),
+        ("temperatures", shipped.temperatures, "temperatures_sha256"),
+        ("reference input", shipped.input, "input_sha256"),
     )
     return [
         f"{name} {path} has sha256 {_sha256(path)}, the record {record[key]}"
@@ -80,40 +106,45 @@ def _stale(record: dict[str, Any]) -> list[str]:
     ]
 
 
-def _require_current(record: dict[str, Any]) -> None:
-    stale = _stale(record)
+def _require_current(record: dict[str, Any], shipped: Shipped) -> None:
+    stale = _stale(record, shipped)
     if stale:
         pytest.fail(
-            "the shipped files are not the ones tests/data/reference_outputs.json was recorded "
-            f"with: {'; '.join(stale)}. If they were replaced on purpose, re-record with "
-            f"`python {SCRIPT}` and commit tests/data/; otherwise restore them",
+            f"the shipped files are not the ones {shipped.record.relative_to(REPO)} was "
+            f"recorded with: {'; '.join(stale)}. If they were replaced on purpose, re-record "
+            f"with `{shipped.command}` and commit tests/data/; otherwise restore them",
             pytrace=False,
         )
 
 
-@pytest.fixture(scope="module")
-def record() -> dict[str, Any]:
-    return json.loads(RECORD.read_text())
+@pytest.fixture(scope="module", params=list(SHIPPED))
+def shipped(request: pytest.FixtureRequest) -> Shipped:
+    return SHIPPED[request.param]
 
 
 @pytest.fixture(scope="module")
-def temperatures() -> dict[str, float]:
+def record(shipped: Shipped) -> dict[str, Any]:
+    return json.loads(shipped.record.read_text())
+
+
+@pytest.fixture(scope="module")
+def temperatures(shipped: Shipped) -> dict[str, float]:
     """``{task: T}`` straight from the shipped JSON (not through TemperatureScaler)."""
-    return json.loads(TEMPERATURES.read_text())["temperatures"]
+    return json.loads(shipped.temperatures.read_text())["temperatures"]
 
 
 @pytest.fixture(scope="module")
-def observations(record: dict[str, Any]) -> dict[str, TensorDict]:
-    _require_current(record)
-    return _script().read_input(INPUT)
+def observations(record: dict[str, Any], shipped: Shipped) -> dict[str, TensorDict]:
+    _require_current(record, shipped)
+    return _script().read_input(shipped.input)
 
 
 @pytest.fixture(scope="module")
-def policies(record: dict[str, Any]) -> dict[str, torch.nn.Module]:
+def policies(record: dict[str, Any], shipped: Shipped) -> dict[str, torch.nn.Module]:
     """The three strategies as ``uatorchrl evaluate`` builds them (the scaler given to all)."""
-    _require_current(record)
-    actor, _ = load_actor(CHECKPOINT)
-    scaler = TemperatureScaler.load(TEMPERATURES)
+    _require_current(record, shipped)
+    actor, _ = load_actor(shipped.checkpoint)
+    scaler = TemperatureScaler.load(shipped.temperatures)
     return {s: make_policy(actor, s, scaler=scaler) for s in STRATEGIES}
 
 
@@ -159,24 +190,29 @@ def _equal(errors: list[str], what: str, got: Any, want: Any, hint: str = "") ->
         errors.append(f"{what}: got {got}, recorded {want}{hint}")
 
 
-def test_shipped_files_match_the_record(record: dict[str, Any]) -> None:
-    _require_current(record)
+def test_shipped_files_match_the_record(record: dict[str, Any], shipped: Shipped) -> None:
+    _require_current(record, shipped)
 
 
-def test_record_covers_the_checkpoint_tasks(record: dict[str, Any], temperatures: dict) -> None:
-    _require_current(record)
-    _, info = load_actor(CHECKPOINT)
+def test_record_covers_the_checkpoint_tasks(
+    record: dict[str, Any], temperatures: dict, shipped: Shipped
+) -> None:
+    _require_current(record, shipped)
+    _, info = load_actor(shipped.checkpoint)
     assert sorted(record["tasks"]) == sorted(info["tasks"]), (
         f"the record covers {record['tasks']}, the checkpoint was trained on {info['tasks']}; "
-        f"re-record with `python {SCRIPT}`"
+        f"re-record with `{shipped.command}`"
     )
     missing = [t for t in record["tasks"] if t not in temperatures]
-    assert not missing, f"{TEMPERATURES} has no temperature for {missing}"
+    assert not missing, f"{shipped.temperatures} has no temperature for {missing}"
 
 
 @pytest.mark.parametrize("strategy", STRATEGIES)
 def test_selector_settings_match_the_record(
-    record: dict[str, Any], policies: dict[str, torch.nn.Module], strategy: str
+    record: dict[str, Any],
+    policies: dict[str, torch.nn.Module],
+    strategy: str,
+    shipped: Shipped,
 ) -> None:
     sel = _selector(policies[strategy])
     got = {
@@ -187,13 +223,16 @@ def test_selector_settings_match_the_record(
     }
     assert got == record["selector"][strategy], (
         f"{strategy}'s default selector changed: {got}, recorded {record['selector'][strategy]}; "
-        f"if on purpose, re-record with `python {SCRIPT}`"
+        f"if on purpose, re-record with `{shipped.command}`"
     )
 
 
 @pytest.mark.parametrize("strategy", STRATEGIES)
 def test_outputs_match_the_record(
-    record: dict[str, Any], outputs: dict[tuple[str, str], TensorDict], strategy: str
+    record: dict[str, Any],
+    outputs: dict[tuple[str, str], TensorDict],
+    strategy: str,
+    shipped: Shipped,
 ) -> None:
     errors: list[str] = []
     fixed = [tuple(v) for v in record["fixed_voxels"]]
@@ -292,7 +331,7 @@ def test_outputs_match_the_record(
     assert not errors, (
         f"the shipped policy's outputs differ from the record ({len(errors)}):\n  "
         + "\n  ".join(errors)
-        + f"\nif the pipeline changed on purpose, re-record with `python {SCRIPT}`"
+        + f"\nif the pipeline changed on purpose, re-record with `{shipped.command}`"
     )
 
 
@@ -355,3 +394,28 @@ def test_uncertainty_aware_strategies_select_on_the_right_logits(
     if strategy == "ua-calibrated":
         # on some task the raw-logit score differs: the check above tells the two apart
         assert discriminating > 0
+
+
+def test_the_recorder_reproduces_the_default_record(tmp_path: Path) -> None:
+    # the script, run now on the record's first task (its scene drawn afresh from the same
+    # seed), writes what the committed record holds: the record is the recorder's output
+    shipped = SHIPPED["default"]
+    committed = json.loads(shipped.record.read_text())
+    _require_current(committed, shipped)
+    task = committed["tasks"][0]
+    rec = _script()
+    rec.write_input([task], tmp_path / "input.npz")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        doc = rec.record(shipped.checkpoint, shipped.temperatures, tmp_path / "input.npz")
+    finally:
+        torch.set_num_threads(threads)
+    assert doc["tasks"] == [task] and doc["selector"] == committed["selector"]
+    assert doc["checkpoint_sha256"] == committed["checkpoint_sha256"]
+    for strategy, want in committed["outputs"][task].items():
+        got = doc["outputs"][task][strategy]
+        assert got["argmax_voxel"] == want["argmax_voxel"], strategy
+        if want["selection_margin"] >= NEAR_TIE:
+            assert got["chosen_voxel"] == want["chosen_voxel"], strategy
+        assert abs(got["neighbourhood_score"] - want["neighbourhood_score"]) < PROB_ATOL, strategy

@@ -9,7 +9,12 @@ pipeline on the stored input and compares with what this script recorded.
 (re-export, retraining, recalibration), or when the pipeline is changed on purpose so that the
 shipped policy acts differently. Then commit the two files it writes::
 
-    python scripts/record_reference_outputs.py            # the shipped files
+    python scripts/record_reference_outputs.py            # the shipped default's files
+    python scripts/record_reference_outputs.py --keep-input \
+        --checkpoint checkpoints/six_task/policy.pt \
+        --temperatures checkpoints/six_task/calibration/temperatures.json \
+        --input tests/data/six_task/reference_input.npz \
+        --out tests/data/six_task/reference_outputs.json  # the six-task model's
     python scripts/record_reference_outputs.py --checkpoint other.pt --temperatures t.json \\
         --out /tmp/reference_outputs.json                 # anything else, elsewhere
 
@@ -50,7 +55,7 @@ from uatorchrl.config import DEFAULT_CHECKPOINT
 from uatorchrl.envs.tasks import get_task
 from uatorchrl.modules.selector import UncertaintyAwareSelector
 from uatorchrl.modules.temperature import TemperatureScaler
-from uatorchrl.policy import STRATEGIES, make_policy
+from uatorchrl.policy import BASE_STRATEGIES, make_policy
 
 REPO = Path(__file__).resolve().parents[2]  # the repository (scripts/, tests/ live there)
 
@@ -72,6 +77,8 @@ TABLE_RGB = (168, 140, 104)
 # (colour, half sizes in metres) of each task's objects; colours are those the tasks render
 # (uatorchrl.envs.tasks documents them), shapes are boxes (a disc or a ball is a flat box or a cube).
 RED, GREEN, BLUE, GREY = (255, 0, 0), (0, 255, 0), (12, 42, 160), (200, 200, 200)
+PURE_BLUE, WHITE, GOLD = (0, 0, 255), (255, 255, 255), (219, 181, 57)
+ORANGE, LIGHT_ORANGE = (236, 115, 87), (255, 210, 137)
 _OBJECTS: dict[str, list[tuple[tuple[int, int, int], tuple[float, float, float], bool]]] = {
     # (colour, half sizes, on the table?) -- False: floating (PickCube's goal marker)
     "PickCube-v1": [(RED, (0.02, 0.02, 0.02), True), (GREEN, (0.025, 0.025, 0.025), False)],
@@ -80,6 +87,23 @@ _OBJECTS: dict[str, list[tuple[tuple[int, int, int], tuple[float, float, float],
     "StackCube-v1": [(RED, (0.02, 0.02, 0.02), True), (GREEN, (0.02, 0.02, 0.02), True)],
     "PlaceSphere-v1": [(BLUE, (0.02, 0.02, 0.02), True), (GREY, (0.05, 0.05, 0.02), True)],
     "LiftPegUpright-v1": [(RED, (0.06, 0.025, 0.025), True), (BLUE, (0.06, 0.025, 0.025), True)],
+    # the ten-task model's four further tasks (the L-shaped tool as its long arm; the charger's
+    # receptacle as a white slab, its holes' gold as a thin plate on it)
+    "PullCubeTool-v1": [(RED, (0.2, 0.02, 0.01), True), (BLUE, (0.02, 0.02, 0.02), True)],
+    "StackPyramid-v1": [
+        (RED, (0.02, 0.02, 0.02), True),
+        (GREEN, (0.02, 0.02, 0.02), True),
+        (PURE_BLUE, (0.02, 0.02, 0.02), True),
+    ],
+    "PegInsertionSide-v1": [
+        (ORANGE, (0.06, 0.015, 0.015), True),
+        (LIGHT_ORANGE, (0.05, 0.05, 0.06), True),
+    ],
+    "PlugCharger-v1": [
+        (WHITE, (0.02, 0.02, 0.02), True),
+        (WHITE, (0.01, 0.05, 0.05), True),
+        (GOLD, (0.012, 0.02, 0.01), False),
+    ],
 }
 _DEFAULT_OBJECTS = [(RED, (0.02, 0.02, 0.02), True), (BLUE, (0.03, 0.03, 0.03), True)]
 
@@ -302,7 +326,8 @@ def record(checkpoint: Path, temperatures: Path, input_path: Path) -> dict[str, 
         "outputs": {},
     }
     with torch.no_grad():
-        for strategy in STRATEGIES:
+        # the three base strategies (the abstaining ones add a help request, not an action)
+        for strategy in BASE_STRATEGIES:
             policy = make_policy(actor, strategy, scaler=scaler)
             doc["selector"][strategy] = selector_settings(policy)
             for task, obs in observations.items():
