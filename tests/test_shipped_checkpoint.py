@@ -26,6 +26,7 @@ translation and the move are not compared (the score and the brute-force argmax 
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 from pathlib import Path
@@ -148,21 +149,27 @@ def policies(record: dict[str, Any], shipped: Shipped) -> dict[str, torch.nn.Mod
     return {s: make_policy(actor, s, scaler=scaler) for s in STRATEGIES}
 
 
+@contextlib.contextmanager
+def _one_thread():
+    """One torch thread, as recorded: the reduction order of the kernels is then fixed."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
 @pytest.fixture(scope="module")
 def outputs(
     policies: dict[str, torch.nn.Module], observations: dict[str, TensorDict]
 ) -> dict[tuple[str, str], TensorDict]:
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # as recorded: the reduction order of the kernels is then fixed
-    try:
-        with torch.no_grad():
-            return {
-                (task, s): policy(obs.clone())
-                for s, policy in policies.items()
-                for task, obs in observations.items()
-            }
-    finally:
-        torch.set_num_threads(threads)
+    with _one_thread(), torch.no_grad():
+        return {
+            (task, s): policy(obs.clone())
+            for s, policy in policies.items()
+            for task, obs in observations.items()
+        }
 
 
 def _selector(policy: torch.nn.Module) -> UncertaintyAwareSelector:
@@ -405,12 +412,8 @@ def test_the_recorder_reproduces_the_default_record(tmp_path: Path) -> None:
     task = committed["tasks"][0]
     rec = _script()
     rec.write_input([task], tmp_path / "input.npz")
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with _one_thread():
         doc = rec.record(shipped.checkpoint, shipped.temperatures, tmp_path / "input.npz")
-    finally:
-        torch.set_num_threads(threads)
     assert doc["tasks"] == [task] and doc["selector"] == committed["selector"]
     assert doc["checkpoint_sha256"] == committed["checkpoint_sha256"]
     for strategy, want in committed["outputs"][task].items():
