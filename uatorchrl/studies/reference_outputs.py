@@ -10,10 +10,10 @@ pipeline on the stored input and compares with what this script recorded.
 shipped policy acts differently. Then commit the two files it writes::
 
     python scripts/record_reference_outputs.py            # the shipped default's files
-    python scripts/record_reference_outputs.py --keep-input \
-        --checkpoint checkpoints/six_task/policy.pt \
-        --temperatures checkpoints/six_task/calibration/temperatures.json \
-        --input tests/data/six_task/reference_input.npz \
+    python scripts/record_reference_outputs.py --keep-input \\
+        --checkpoint checkpoints/six_task/policy.pt \\
+        --temperatures checkpoints/six_task/calibration/temperatures.json \\
+        --input tests/data/six_task/reference_input.npz \\
         --out tests/data/six_task/reference_outputs.json  # the six-task model's
     python scripts/record_reference_outputs.py --checkpoint other.pt --temperatures t.json \\
         --out /tmp/reference_outputs.json                 # anything else, elsewhere
